@@ -57,6 +57,29 @@ def _to_groups(x: jax.Array, geometry: str) -> jax.Array:
     raise ValueError(f"geometry must be one of {GEOMETRIES}, got {geometry!r}")
 
 
+def affinity_coefficients(norm_dist: jax.Array, rho: float) -> jax.Array:
+    """Signed attraction/repulsion coefficients alpha at one temperature (paper Eqs. 29-32).
+
+    Args:
+      norm_dist: (..., G, G+1) normalised distances from each of G siblings to its references
+        (the G siblings, then the demonstration), with the self-penalty already added.
+      rho: temperature.
+    Returns:
+      (..., G, G+1) coefficients: negative on the siblings, positive on the demonstration;
+      every row sums to zero (cross-side mass coupling).
+    """
+    num_siblings = norm_dist.shape[-2]
+    logits = -norm_dist / rho
+    to_refs = jax.nn.softmax(logits, axis=-1)  # each sibling over its references
+    to_sibs = jax.nn.softmax(logits, axis=-2)  # each reference over competing siblings
+    affinity = jnp.sqrt(jnp.maximum(to_refs * to_sibs, _AFFINITY_FLOOR))
+    neg, pos = affinity[..., :num_siblings], affinity[..., num_siblings:]
+    return jnp.concatenate(
+        [-neg * jnp.sum(pos, -1, keepdims=True), pos * jnp.sum(neg, -1, keepdims=True)],
+        axis=-1,
+    )
+
+
 def _group_field(
     x: jax.Array, y: jax.Array, mask: jax.Array, temperatures: Sequence[float]
 ) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
@@ -100,16 +123,7 @@ def _group_field(
     field = jnp.zeros_like(x)
     energies = []
     for rho in temperatures:
-        logits = -norm_dist / rho
-        to_refs = jax.nn.softmax(logits, axis=-1)  # each sibling over its references
-        to_sibs = jax.nn.softmax(logits, axis=-2)  # each reference over competing siblings
-        affinity = jnp.sqrt(jnp.maximum(to_refs * to_sibs, _AFFINITY_FLOOR))
-        neg, pos = affinity[..., :num_siblings], affinity[..., num_siblings:]
-        # Cross-side mass coupling: every row of coefficients sums to zero.
-        coeff = jnp.concatenate(
-            [-neg * jnp.sum(pos, -1, keepdims=True), pos * jnp.sum(neg, -1, keepdims=True)],
-            axis=-1,
-        )  # (B, G, G+1)
+        coeff = affinity_coefficients(norm_dist, rho)  # (B, G, G+1)
         # F_g = sum_u coeff_gu (y_u - x_g), written without materialising the differences.
         force = jnp.einsum("bgu,bus->bgs", coeff, refs_bar)
         force = force - jnp.sum(coeff, -1, keepdims=True) * x_bar
@@ -255,4 +269,11 @@ def num_groups(geometry: str, horizon: int, dims: int) -> int:
     return {"pdtd": dims, "chunk": 1, "step": horizon}[geometry]
 
 
-__all__ = ["GEOMETRIES", "DEFAULT_TEMPERATURES", "pdtd_loss", "drift_field", "num_groups"]
+__all__ = [
+    "GEOMETRIES",
+    "DEFAULT_TEMPERATURES",
+    "pdtd_loss",
+    "drift_field",
+    "affinity_coefficients",
+    "num_groups",
+]
