@@ -1,0 +1,453 @@
+"""Training: ``python -m driftjax.train --config tabletop.py [--config.key=value ...] [--resume]``.
+
+Reads top to bottom: resolve the config, build the mesh, the data, the model and the
+optimizer, restore or initialize the state, then run one jitted, sharded train step per
+batch with logging and checkpoints. The same code runs on 1 CPU, 1 GPU, many GPUs or many
+hosts (see `driftjax.sharding`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from driftjax import checkpoint as ckpt_lib
+from driftjax import configlib, inputs, models, objectives, sharding
+from driftjax.data import DataLoader, LeRobotDataset, NormStats, save_norm_stats
+
+
+class TrainingError(RuntimeError):
+    """The run cannot start or continue (bad config, non-finite loss, ...)."""
+
+
+# --------------------------------------------------------------------------------------
+# Config resolution.
+
+
+def has_gpu() -> bool:
+    return any(d.platform == "gpu" for d in jax.devices())
+
+
+def model_config_from(config: ml_collections.ConfigDict) -> models.ModelConfig:
+    """The `ModelConfig` a training config asks for (``auto``: small on GPU, tiny on CPU)."""
+    preset = config.model.preset
+    if preset == "auto":
+        preset = "small" if has_gpu() else "tiny"
+    overrides: dict[str, Any] = {"action_horizon": config.model.action_horizon}
+    if config.model.dtype:
+        overrides["dtype"] = config.model.dtype
+    if config.model.max_token_len:
+        overrides["max_token_len"] = config.model.max_token_len
+    return models.get_preset(preset, **overrides)
+
+
+def run_dir_from(config: ml_collections.ConfigDict) -> pathlib.Path:
+    if config.run_dir:
+        return pathlib.Path(config.run_dir)
+    tag = f"{config.name}-{config.method}"
+    if config.method == "drift":
+        tag += f"-{config.drift.geometry}"
+    return pathlib.Path("runs") / f"{tag}-s{config.seed}"
+
+
+def validate(config: ml_collections.ConfigDict) -> None:
+    if config.method not in models.METHODS:
+        raise TrainingError(f"method must be one of {models.METHODS}, got {config.method!r}")
+    if config.drift.geometry not in ("pdtd", "chunk", "step"):
+        raise TrainingError(f"drift.geometry must be pdtd | chunk | step, got {config.drift.geometry!r}")
+    if config.init.expert not in ("fresh", "keep"):
+        raise TrainingError(f"init.expert must be fresh | keep, got {config.init.expert!r}")
+    if not config.data.path:
+        raise TrainingError("data.path is empty: give a LeRobot dataset directory")
+    if config.train.steps < 1 or config.train.batch_size < 1:
+        raise TrainingError("train.steps and train.batch_size must be positive")
+
+
+# --------------------------------------------------------------------------------------
+# Optimizer and train step.
+
+
+def learning_rate_schedule(config) -> optax.Schedule:
+    t = config.train
+    return optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=t.lr,
+        warmup_steps=min(t.warmup_steps, max(t.steps - 1, 0)),
+        decay_steps=t.steps,
+        end_value=t.lr * t.end_lr_ratio,
+    )
+
+
+def make_optimizer(config, params_shape) -> optax.GradientTransformation:
+    """AdamW with warmup + cosine decay and global-norm clipping; with
+    ``train.freeze_backbone`` the backbone's updates are exactly zero (Expert-only)."""
+    t = config.train
+    tx = optax.chain(
+        optax.clip_by_global_norm(t.grad_clip),
+        optax.adamw(learning_rate_schedule(config), b1=t.b1, b2=t.b2, weight_decay=t.weight_decay),
+    )
+    if t.freeze_backbone:
+        labels = jax.tree.map(lambda b: "frozen" if b else "train", models.backbone_mask(params_shape))
+        tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+    return tx
+
+
+def make_train_step(loss_fn, tx, schedule, ema_decay: float):
+    """(state, batch) -> (state, metrics); the per-step key is fold_in(rng, step)."""
+
+    def train_step(state, batch):
+        key = jax.random.fold_in(state["rng"], state["step"])
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"], batch, key)
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        ema = jax.tree.map(lambda e, p: ema_decay * e + (1.0 - ema_decay) * p, state["ema_params"], params)
+        metrics = dict(metrics)
+        metrics["loss"] = loss
+        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["lr"] = schedule(state["step"])
+        new_state = {
+            "step": state["step"] + 1,
+            "rng": state["rng"],
+            "params": params,
+            "ema_params": ema,
+            "opt_state": opt_state,
+        }
+        return new_state, metrics
+
+    return train_step
+
+
+def scalar_metrics(metrics: dict) -> dict[str, float]:
+    """Host floats of the scalar metrics (per-group arrays are summarised elsewhere)."""
+    return {k: float(v) for k, v in metrics.items() if np.ndim(v) == 0}
+
+
+# --------------------------------------------------------------------------------------
+# Parameters from another checkpoint.
+
+
+def initial_params(config, model_config, key, mesh, param_sh):
+    """Fresh params, or params taken from ``init.from`` (a driftjax run or openpi params)."""
+    init = jax.jit(lambda k: models.init_params(model_config, k, method=config.method), out_shardings=param_sh)
+    source = config.init["from"]
+    if not source:
+        return init(key)
+    source = pathlib.Path(source)
+    if (source / "checkpoints").is_dir():
+        params = load_run_params(source, model_config, mesh)
+    else:
+        try:
+            from driftjax.models import pretrained  # openpi / PaliGemma checkpoints
+        except ImportError as err:
+            raise TrainingError(f"init.from={source} is not a driftjax run directory") from err
+        params = pretrained.load_openpi_params(source, model_config, backbone_only=config.init.expert == "fresh")
+    k_expert, k_convert = jax.random.split(jax.random.fold_in(key, 1))
+    if config.init.expert == "fresh":
+        params = models.reinit_action_expert(params, model_config, k_expert, method=config.method)
+    else:
+        params = models.convert_params(params, model_config, k_convert, method=config.method)
+    return jax.device_put(params, param_sh)
+
+
+def load_run_params(run_dir: pathlib.Path, model_config, mesh):
+    """EMA params of a driftjax run's latest checkpoint, checked against ``model_config``."""
+    meta = ckpt_lib.load_run_meta(run_dir)
+    saved_model = meta["model_config"]
+    current = dataclasses.asdict(model_config)
+    diffs = {
+        k: (saved_model.get(k), v) for k, v in current.items() if k not in ("dtype", "remat", "name") and saved_model.get(k) != v
+    }
+    if diffs:
+        raise TrainingError(f"init.from={run_dir}: model differs from this run's (checkpoint, run): {diffs}")
+    source_method = meta["config"]["method"]
+    shapes = jax.eval_shape(lambda k: models.init_params(model_config, k, method=source_method), jax.random.key(0))
+    abstract = {"params": shapes, "ema_params": shapes}
+    abstract = jax.tree.map(
+        lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
+        abstract,
+        sharding.tree_shardings(abstract, mesh),
+    )
+    checkpointer = ckpt_lib.Checkpointer(run_dir)
+    try:
+        restored = checkpointer.restore_params(abstract)
+    finally:
+        checkpointer.close()
+    return restored["ema_params"]
+
+
+# --------------------------------------------------------------------------------------
+# Logging.
+
+
+class MetricsLog:
+    """JSONL + TensorBoard event files in the run directory (process 0 only)."""
+
+    def __init__(self, run_dir: pathlib.Path, enabled: bool):
+        self.enabled = enabled
+        if not enabled:
+            return
+        self.jsonl = open(run_dir / "metrics.jsonl", "a")
+        try:
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(str(run_dir / "tensorboard"))
+        except ImportError:  # optional: JSONL is always written
+            self.tb = None
+
+    def write(self, step: int, values: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        self.jsonl.write(json.dumps({"step": step, **values}) + "\n")
+        self.jsonl.flush()
+        if self.tb is not None:
+            for k, v in values.items():
+                self.tb.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self.enabled:
+            self.jsonl.close()
+            if self.tb is not None:
+                self.tb.close()
+
+
+# --------------------------------------------------------------------------------------
+# The run.
+
+
+def prepare_data(config):
+    """Generates the MJX tabletop demonstrations into ``data.path`` if asked and absent."""
+    path = pathlib.Path(config.data.path)
+    if (path / "meta" / "info.json").is_file() or not config.data.generate:
+        return path
+    from driftjax.envs import generate  # the MJX tabletop generator (heavy import)
+
+    print(f"dataset {path} not found: generating tabletop demonstrations ...", flush=True)
+    generate.generate_dataset(
+        path,
+        suites=config.data.generate_suites,
+        episodes_per_task=config.data.generate_episodes_per_task,
+        image_size=model_config_from(config).image_size,
+        seed=config.seed,
+    )
+    return path
+
+
+def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
+    """Runs (or resumes) a training run; returns a summary dict (final step, metrics, run_dir)."""
+    validate(config)
+    sharding.maybe_initialize_distributed()
+    is_main = jax.process_index() == 0
+    run_dir = run_dir_from(config)
+    checkpointer = ckpt_lib.Checkpointer(
+        run_dir, keep_last=config.train.keep_last, keep_every=config.train.keep_every or None
+    )
+    latest = checkpointer.latest_step()
+    if latest is not None and not resume:
+        raise TrainingError(
+            f"{run_dir} already holds checkpoints (latest step {latest}); pass --resume to continue "
+            "it or set --config.run_dir to start a new run"
+        )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    model_config = model_config_from(config)
+    config_json = ckpt_lib.config_to_json(config)
+    mesh = sharding.make_mesh(config.train.fsdp)
+    if config.train.batch_size % mesh.size:
+        raise TrainingError(f"train.batch_size={config.train.batch_size} must divide over {mesh.size} devices")
+
+    meta = None
+    if latest is not None:
+        meta = checkpointer.read_meta(latest)
+        ckpt_lib.check_compatible(meta["config"], config_json)
+    data_path = prepare_data(config)
+    dataset = LeRobotDataset(data_path)
+    norm_stats = NormStats.from_json(meta["norm_stats"]) if meta else None
+    loader = DataLoader(
+        dataset,
+        batch_size=config.train.batch_size,
+        horizon=model_config.action_horizon,
+        seed=config.seed,
+        image_size=model_config.image_size,
+        norm_stats=norm_stats,
+        feature_map=None if config.data.feature_map == "auto" else config.data.feature_map,
+        prefetch=config.data.prefetch,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
+    )
+    norm_stats = loader.norm_stats
+    if meta:
+        loader.load_state_dict(meta["data_position"])
+    tokenizer = models.tokenizer.get_tokenizer(config.data.tokenizer, config.data.tokenizer_path or None)
+
+    key = jax.random.key(config.seed)
+    k_params, k_rng = jax.random.split(key)
+    shapes = jax.eval_shape(lambda k: models.init_params(model_config, k, method=config.method), k_params)
+    tx = make_optimizer(config, shapes)
+    schedule = learning_rate_schedule(config)
+    abstract_state = {
+        "step": jax.ShapeDtypeStruct((), jnp.int32),
+        "rng": jax.eval_shape(lambda: jax.random.key_data(k_rng)),
+        "params": shapes,
+        "ema_params": shapes,
+        "opt_state": jax.eval_shape(tx.init, shapes),
+    }
+    state_sh = sharding.tree_shardings(abstract_state, mesh, config.train.min_shard_size)
+    if meta is not None:
+        abstract = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), abstract_state, state_sh)
+        state, _ = checkpointer.restore(abstract, latest)
+        start_step = int(state["step"])
+        print(f"resumed {run_dir} at step {start_step}", flush=True)
+    else:
+        params = initial_params(config, model_config, k_params, mesh, state_sh["params"])
+        state = {
+            "step": jnp.zeros((), jnp.int32),
+            "rng": jax.random.key_data(k_rng),
+            "params": params,
+            "ema_params": jax.tree.map(jnp.copy, params),
+            "opt_state": jax.jit(tx.init, out_shardings=state_sh["opt_state"])(params),
+        }
+        state = jax.device_put(state, state_sh)
+        start_step = 0
+        if is_main:
+            (run_dir / "config.json").write_text(json.dumps(config_json, indent=2))
+            save_norm_stats(norm_stats, run_dir / "norm_stats.json")
+
+    loss_fn = objectives.make_loss(
+        config.method,
+        model_config,
+        geometry=config.drift.geometry,
+        num_siblings=config.drift.num_siblings,
+        temperatures=tuple(config.drift.temperatures),
+        freeze_backbone=config.train.freeze_backbone,
+    )
+
+    def step_with_raw_rng(state, batch):
+        state = dict(state, rng=jax.random.wrap_key_data(state["rng"]))
+        new_state, metrics = make_train_step(loss_fn, tx, schedule, config.train.ema_decay)(state, batch)
+        return dict(new_state, rng=jax.random.key_data(new_state["rng"])), metrics
+
+    batch_sh = sharding.batch_sharding(mesh)
+    step_fn = jax.jit(
+        step_with_raw_rng,
+        in_shardings=(state_sh, batch_sh),
+        out_shardings=(state_sh, sharding.replicated(mesh)),
+        donate_argnums=(0,),
+    )
+
+    def save(step: int) -> None:
+        meta_out = {
+            "config": config_json,
+            "step": step,
+            "data_position": loader.state_dict(),
+            "norm_stats": norm_stats.to_json(),
+            "model_config": dataclasses.asdict(model_config),
+            "method": config.method,
+        }
+        checkpointer.save(step, state, meta_out)
+
+    log = MetricsLog(run_dir, is_main)
+    total = config.train.steps
+    progress = None
+    if is_main and config.train.progress:
+        from tqdm import tqdm
+
+        progress = tqdm(total=total, initial=start_step, desc=f"train {config.method}", dynamic_ncols=True)
+    pending: list[tuple[int, Any]] = []  # (step, device loss) not yet checked for finiteness
+    last_good = latest
+    t_last, steps_since = time.perf_counter(), 0
+    iterator = iter(loader)
+    summary: dict[str, Any] = {"run_dir": str(run_dir), "start_step": start_step}
+    last_metrics: dict[str, float] = {}
+
+    def check_finite() -> None:
+        for s, loss in pending:
+            if not math.isfinite(float(loss)):
+                raise TrainingError(
+                    f"non-finite loss {float(loss)} at step {s}; stopping. The last good checkpoint "
+                    f"is step {last_good} in {checkpointer.directory}"
+                )
+        pending.clear()
+
+    try:
+        for step in range(start_step, total):
+            batch = inputs.model_batch(next(iterator), model_config, tokenizer)
+            batch = sharding.global_batch_from_local(batch, mesh)
+            state, metrics = step_fn(state, batch)
+            pending.append((step + 1, metrics["loss"]))
+            steps_since += 1
+            done = step + 1
+            if done % config.train.log_every == 0 or done == total:
+                check_finite()
+                now = time.perf_counter()
+                values = scalar_metrics(metrics)
+                values["steps_per_s"] = steps_since / max(now - t_last, 1e-9)
+                t_last, steps_since = now, 0
+                log.write(done, values)
+                last_metrics = values
+                if progress is not None:
+                    energy = next((v for k, v in values.items() if k.startswith("drift_energy")), None)
+                    post = {"loss": f"{values['loss']:.4g}", "lr": f"{values['lr']:.2e}", "it/s": f"{values['steps_per_s']:.2f}"}
+                    if energy is not None:
+                        post["energy"] = f"{energy:.3g}"
+                    progress.set_postfix(post, refresh=False)
+            if progress is not None:
+                progress.update(1)
+            if done % config.train.save_every == 0 or done == total:
+                check_finite()
+                save(done)
+                last_good = done
+    finally:
+        if progress is not None:
+            progress.close()
+        loader.close()
+        checkpointer.close()
+        log.close()
+    summary.update({"final_step": total, "metrics": last_metrics})
+    if config.eval.enabled and is_main:
+        from driftjax import evaluate  # MJX evaluation (heavy import)
+
+        summary["eval"] = evaluate.evaluate_run(
+            run_dir,
+            suites=config.eval.suites,
+            episodes_per_task=config.eval.episodes_per_task,
+            replan_steps=config.eval.replan_steps,
+            num_steps=config.eval.num_steps,
+            use_ema=config.eval.use_ema,
+            seed=config.seed,
+        )
+    return summary
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        config, rest = configlib.parse_config_args(argv)
+    except configlib.ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    resume = "--resume" in rest
+    unknown = [a for a in rest if a != "--resume"]
+    if unknown:
+        print(f"error: unknown arguments {unknown} (use --config.<key>=<value> or --resume)", file=sys.stderr)
+        return 2
+    try:
+        summary = train(config, resume=resume)
+    except (TrainingError, ckpt_lib.CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(json.dumps({k: v for k, v in summary.items() if k != "eval"}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
