@@ -224,3 +224,32 @@ def test_missing_video_library_is_a_clear_error(good_v21, tmp_path, monkeypatch)
     msg = str(err.value)
     assert "'observation.images.top'" in msg and "'av'" in msg and "imageio" in msg
     assert "episode_000000.mp4" in msg
+
+
+def test_video_columns_decode(tmp_path):
+    """Video-backed cameras (v2.1 layout) decode to the encoded frames (needs PyAV to
+    write the test video; CI without the optional `av` package skips it)."""
+    av = pytest.importorskip("av")
+    root = write_synthetic_dataset(tmp_path / "ds", lengths=(4, 6), image_size=16)
+    yy, xx = np.mgrid[:16, :16]
+    frames = np.stack(
+        [np.stack([(xx * 16 + 20 * i) % 256, yy * 16, np.full_like(xx, 25 * i)], -1) for i in range(10)]
+    ).astype(np.uint8)
+    for ep, imgs in ((0, frames[:4]), (1, frames[4:])):
+        path = root / f"videos/chunk-000/observation.images.top/episode_{ep:06d}.mp4"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with av.open(str(path), "w") as container:
+            stream = container.add_stream("libx264", rate=10)
+            stream.width = stream.height = 16
+            stream.pix_fmt, stream.options = "yuv444p", {"crf": "0"}
+            for img in imgs:
+                for packet in stream.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                    container.mux(packet)
+            for packet in stream.encode():
+                container.mux(packet)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["observation.images.top"] = {"dtype": "video", "shape": [16, 16, 3], "names": None}
+    (root / "meta/info.json").write_text(json.dumps(info))
+    ds = LeRobotDataset(root)
+    for i in range(10):
+        assert np.abs(ds.image("observation.images.top", i).astype(int) - frames[i]).mean() < 3, i
