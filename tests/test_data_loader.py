@@ -172,3 +172,23 @@ def test_process_sharding_partitions_the_global_batch(dataset, stats):
 def test_loader_rejects_tiny_dataset(dataset, stats):
     with pytest.raises(ValueError, match="fewer than one batch of 64"):
         _loader(dataset, stats, batch_size=64)
+
+
+def test_prepare_observation_matches_loader(dataset, stats):
+    from driftjax.data import prepare_observation
+
+    batch = next(iter(_loader(dataset, stats, num_cameras=3)))
+    ep, fr = int(batch["episode_index"][2]), int(batch["frame_index"][2])
+    row = int(np.cumsum((0,) + LENGTHS)[ep] + fr)
+    obs = prepare_observation(
+        [dataset.image("image", row), dataset.image("wrist_image", row)],
+        dataset.numeric("state")[row],
+        dataset.prompt(row),
+        norm_stats=stats,
+        image_size=S,
+        num_cameras=3,
+    )
+    for key in ("images", "image_mask", "state", "state_mask"):
+        np.testing.assert_array_equal(obs[key][0], batch[key][2], err_msg=key)
+        assert obs[key].dtype == batch[key].dtype
+    assert obs["prompt"] == [batch["prompt"][2]]

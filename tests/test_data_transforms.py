@@ -181,3 +181,17 @@ def test_resize_image():
     assert padded.shape == (20, 20, 3)
     assert padded[:7].max() == 0 and padded[13:].max() == 0 and padded[8:12].min() == 200
     assert resize_image(wide, 20, pad=False).min() == 200
+
+
+def test_normalize_under_jit_matches_numpy():
+    import jax
+    import jax.numpy as jnp
+
+    x = np.random.default_rng(1).normal(size=(50, 4)).astype(np.float32)
+    x[:, 3] = 2.0  # a constant dim too
+    st = _stats(x)
+    y = jax.jit(lambda v: normalize(v, st))(jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(y), normalize(x, st), rtol=1e-6, atol=1e-6)
+    back = jax.jit(lambda v: unnormalize(jnp.pad(v, ((0, 0), (0, 28))), st))(y)
+    assert back.shape == (50, 4)
+    np.testing.assert_allclose(np.asarray(back), x, rtol=1e-5, atol=1e-5)

@@ -15,7 +15,7 @@ from driftjax.data.normalize import (
     save_norm_stats,
     unnormalize,
 )
-from driftjax.data.transforms import MODEL_DIM, chunk_indices, pad_to_dim, resize_image
+from driftjax.data.transforms import MODEL_DIM, chunk_indices, pad_to_dim, prepare_observation, resize_image
 
 __all__ = [
     "LIBERO",
@@ -34,6 +34,7 @@ __all__ = [
     "load_norm_stats",
     "normalize",
     "pad_to_dim",
+    "prepare_observation",
     "resize_image",
     "save_norm_stats",
     "unnormalize",

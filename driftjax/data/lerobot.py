@@ -556,7 +556,8 @@ class LeRobotDataset:
         self._numeric: dict[str, np.ndarray] = {}
         self._images: dict[str, pa.Array] = {}
         self._video_keys = [k for k, s in self.features.items() if s["dtype"] == "video"]
-        self._video_ref: dict[str, list[tuple[str, float]]] = {}  # key -> per-episode (path, t0)
+        # key -> {episode_index: (video file, timestamp of the episode's first frame in it)}
+        self._video_ref: dict[str, dict[int, tuple[str, float]]] = {}
         if self.version.startswith("v2."):
             self._load_v2()
         elif self.version.startswith("v3."):
@@ -566,7 +567,8 @@ class LeRobotDataset:
                 f"{info_path}: codebase_version {self.version!r} is not supported (v2.0, v2.1, v3.0)"
             )
         for key in self._video_keys:  # fail now, naming the column, if videos can't be decoded
-            path = self._video_ref[key][0][0] if self._video_ref.get(key) else str(self.root / "videos")
+            refs = self._video_ref.get(key)
+            path = next(iter(refs.values()))[0] if refs else str(self.root / "videos")
             video_lib.require_video_backend(key, path)
 
     # -- loading -----------------------------------------------------------------------
@@ -602,7 +604,7 @@ class LeRobotDataset:
             parts.append(self._load_file(rel, [(e, length, task)]))
             for key in self._video_keys:
                 vrel = vtemplate.format(episode_chunk=e // chunks, video_key=key, episode_index=e)
-                self._video_ref.setdefault(key, []).append((str(self.root / vrel), 0.0))
+                self._video_ref.setdefault(key, {})[e] = (str(self.root / vrel), 0.0)
         self._assemble(parts)
 
     def _load_v3(self):
@@ -645,7 +647,7 @@ class LeRobotDataset:
                         f"videos/{key}/(chunk_index|file_index|from_timestamp) entries"
                     ) from None
                 vrel = vtemplate.format(video_key=key, chunk_index=c, file_index=fi)
-                self._video_ref.setdefault(key, []).append((str(self.root / vrel), t0))
+                self._video_ref.setdefault(key, {})[int(r["episode_index"])] = (str(self.root / vrel), t0)
         self._assemble([self._load_file(rel, eps) for rel, eps in by_file.items()])
 
     def _load_file(self, rel: str, episodes: list[tuple[int, int, str]]) -> dict[str, Any]:
@@ -761,7 +763,6 @@ class LeRobotDataset:
         starts = np.array([ep.start for ep in episodes])
         self.episode_start = np.repeat(starts, lengths)
         self.episode_end = np.repeat(starts + lengths, lengths)
-        self._episode_pos = np.repeat(np.arange(len(episodes)), lengths)
 
     # -- access ------------------------------------------------------------------------
     def numeric(self, key: str) -> np.ndarray:
@@ -778,7 +779,7 @@ class LeRobotDataset:
         """Camera `key` at frame `i` (row i of the dataset), (H, W, 3) uint8."""
         spec = self.features[key]
         if spec["dtype"] == "video":
-            path, t0 = self._video_ref[key][int(self._episode_pos[i])]
+            path, t0 = self._video_ref[key][int(self.episode_index[i])]
             img = video_lib.read_video_frame(path, t0 + float(self.frame_index[i]) / self.fps, self.fps, key)
         else:
             img = self._decode(self._images[key][int(i)].as_py(), str(self.file_of(i)), key)

@@ -136,23 +136,28 @@ def _scale(stats: FeatureStats, dim: int):
     mid = (q01 + q99) / 2
     half = (q99 - q01) / 2
     degenerate = half < _MIN_RANGE / 2
-    return np.where(degenerate, q01, mid), np.where(degenerate, 1.0, half).astype(np.float32)
+    return np.where(degenerate, q01, mid).astype(np.float32), np.where(degenerate, 1.0, half).astype(np.float32)
 
 
-def normalize(x: np.ndarray, stats: FeatureStats) -> np.ndarray:
+def normalize(x, stats: FeatureStats):
     """(..., D) raw -> (..., D) float32 with the q01..q99 range mapped to [-1, 1].
 
-    D may be smaller than the stats' dimension (the first D are used) but not larger: pad
-    after normalizing.
+    `x` may be a numpy or a jax array (also inside `jit`: the stats are constants), so the
+    loader, the server and the on-device evaluator share one definition. D may be smaller
+    than the stats' dimension (the first D are used) but not larger: pad after normalizing.
     """
-    x = np.asarray(x, np.float32)
+    if not hasattr(x, "shape"):
+        x = np.asarray(x, np.float32)
     centre, half = _scale(stats, x.shape[-1])
-    return ((x - centre) / half).astype(np.float32)
+    return (x.astype(np.float32) - centre) / half
 
 
-def unnormalize(y: np.ndarray, stats: FeatureStats) -> np.ndarray:
-    """Inverse of `normalize`. `y` may carry padding dims beyond the stats' D: they are
-    dropped, so `unnormalize(model_actions[..., :32], stats)` gives (..., D) raw actions."""
-    y = np.asarray(y, np.float32)[..., : stats.dim]
+def unnormalize(y, stats: FeatureStats):
+    """Inverse of `normalize` (numpy or jax). `y` may carry padding dims beyond the stats'
+    D: they are dropped, so `unnormalize(model_actions, stats)` turns (..., 32) model
+    output into (..., D) raw actions."""
+    if not hasattr(y, "shape"):
+        y = np.asarray(y, np.float32)
+    y = y[..., : stats.dim].astype(np.float32)
     centre, half = _scale(stats, y.shape[-1])
-    return (y * half + centre).astype(np.float32)
+    return y * half + centre

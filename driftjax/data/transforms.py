@@ -66,3 +66,47 @@ def resize_image(img: np.ndarray, size: int | tuple[int, int], pad: bool = True)
     top, left = (sh - nh) // 2, (sw - nw) // 2
     out[top : top + nh, left : left + nw] = resized
     return out
+
+
+def prepare_observation(
+    images,
+    state: np.ndarray,
+    prompt: str,
+    *,
+    norm_stats,
+    image_size: int = 224,
+    num_cameras: int | None = None,
+    model_dim: int = MODEL_DIM,
+) -> dict:
+    """One robot observation -> the model-input keys of a training batch, batch axis 1.
+
+    Applies exactly the loader's transforms, so a served or evaluated policy sees what it
+    was trained on.
+
+    Args:
+      images: camera frames (H, W, 3) uint8, in the training feature map's camera order.
+      state: (D_s,) raw state.
+      prompt: the task string.
+      norm_stats: the checkpoint's `NormStats`.
+      image_size, num_cameras, model_dim: as given to the `DataLoader`.
+    Returns:
+      {"images": (1, N_cam, S, S, 3) uint8, "image_mask": (1, N_cam) bool,
+       "state": (1, model_dim) float32, "state_mask": (1, model_dim) bool, "prompt": [str]}.
+    """
+    from driftjax.data.normalize import normalize  # noqa: PLC0415 (keeps this module light)
+
+    images = list(images)
+    n = len(images) if num_cameras is None else int(num_cameras)
+    if n < len(images):
+        raise ValueError(f"{len(images)} camera images but num_cameras={num_cameras}")
+    out = np.zeros((1, n, image_size, image_size, 3), np.uint8)
+    for i, img in enumerate(images):
+        out[0, i] = resize_image(np.asarray(img, np.uint8), image_size)
+    s, s_mask = pad_to_dim(normalize(np.asarray(state, np.float32).reshape(-1), norm_stats["state"]), model_dim)
+    return {
+        "images": out,
+        "image_mask": (np.arange(n) < len(images))[None],
+        "state": s[None].astype(np.float32),
+        "state_mask": s_mask[None],
+        "prompt": [str(prompt)],
+    }
