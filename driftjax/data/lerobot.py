@@ -775,20 +775,35 @@ class LeRobotDataset:
         """The data file holding frame `i`."""
         return self.root / self._files[int(self._file_of_frame[i])]
 
-    def image(self, key: str, i: int) -> np.ndarray:
-        """Camera `key` at frame `i` (row i of the dataset), (H, W, 3) uint8."""
+    def image(self, key: str, i: int, size: int | None = None) -> np.ndarray:
+        """Camera `key` at frame `i` (row i of the dataset), (H, W, 3) uint8; with `size`,
+        resized to (size, size, 3) by `transforms.resize_image` (done on the decoded PIL
+        image, saving two copies per frame)."""
+        from driftjax.data.transforms import resize_image  # noqa: PLC0415 (no import cycle)
+
         spec = self.features[key]
+        where = self.file_of(i)
         if spec["dtype"] == "video":
             path, t0 = self._video_ref[key][int(self.episode_index[i])]
             img = video_lib.read_video_frame(path, t0 + float(self.frame_index[i]) / self.fps, self.fps, key)
+            got = list(img.shape)
         else:
-            img = self._decode(self._images[key][int(i)].as_py(), str(self.file_of(i)), key)
-        if list(img.shape) != list(spec["shape"]):
+            try:
+                img = Image.open(io.BytesIO(self._images[key][int(i)].as_py()))
+                img.load()
+                if img.mode != "RGB":
+                    img = img.convert("RGB")
+            except Exception as e:  # noqa: BLE001 (Pillow raises several types)
+                raise DatasetError(f"{where}: image column {key!r} has undecodable bytes ({e})") from None
+            got = [img.size[1], img.size[0], 3]
+        if got != list(spec["shape"]):
             raise DatasetError(
-                f"{self.file_of(i)}: image column {key!r} frame {int(self.frame_index[i])} of episode "
-                f"{int(self.episode_index[i])} is {list(img.shape)}, declared {list(spec['shape'])}"
+                f"{where}: image column {key!r} frame {int(self.frame_index[i])} of episode "
+                f"{int(self.episode_index[i])} is {got}, declared {list(spec['shape'])}"
             )
-        return img
+        if size is not None:
+            return resize_image(img, size)
+        return np.asarray(img, np.uint8)
 
     def prompt(self, i: int) -> str:
         """The task string of frame `i`."""

@@ -220,7 +220,7 @@ class DataLoader:
         if self._cache is not None and self._cached[row, cam]:
             return self._cache[row, cam]
         key = self.feature_map.cameras[cam]
-        img = transforms.resize_image(self.dataset.image(key, row), self.image_size)
+        img = self.dataset.image(key, row, size=self.image_size)
         if self._cache is not None:
             # Two threads may decode the same frame at once; both write identical bytes.
             self._cache[row, cam] = img

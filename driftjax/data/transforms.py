@@ -46,23 +46,29 @@ def pad_to_dim(x: np.ndarray, dim: int = MODEL_DIM) -> tuple[np.ndarray, np.ndar
     return out, mask
 
 
-def resize_image(img: np.ndarray, size: int | tuple[int, int], pad: bool = True) -> np.ndarray:
-    """(H, W, 3) uint8 -> (S_h, S_w, 3) uint8, bilinear.
+def resize_image(img, size: int | tuple[int, int], pad: bool = True) -> np.ndarray:
+    """(H, W, 3) uint8 array (or a PIL image) -> (S_h, S_w, 3) uint8, bilinear.
 
     With `pad` the aspect ratio is kept and the rest filled with black, as openpi's
     `resize_with_pad` does (square inputs, e.g. LIBERO's 256², are a plain resize).
     """
     sh, sw = (size, size) if isinstance(size, int) else size
-    h, w = img.shape[:2]
+    if isinstance(img, Image.Image):
+        im = img
+        w, h = im.size
+    else:
+        h, w = img.shape[:2]
+        if (h, w) == (sh, sw):
+            return np.ascontiguousarray(img, dtype=np.uint8)
+        im = Image.fromarray(np.asarray(img, np.uint8))
     if (h, w) == (sh, sw):
-        return np.ascontiguousarray(img, dtype=np.uint8)
-    im = Image.fromarray(np.asarray(img, np.uint8))
+        return np.asarray(im, np.uint8)
     if not pad or h * sw == w * sh:
         return np.asarray(im.resize((sw, sh), Image.BILINEAR), np.uint8)
     scale = min(sh / h, sw / w)
     nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
     resized = np.asarray(im.resize((nw, nh), Image.BILINEAR), np.uint8)
-    out = np.zeros((sh, sw, img.shape[2]), np.uint8)
+    out = np.zeros((sh, sw, resized.shape[2]), np.uint8)
     top, left = (sh - nh) // 2, (sw - nw) // 2
     out[top : top + nh, left : left + nw] = resized
     return out
