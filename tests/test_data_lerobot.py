@@ -253,3 +253,14 @@ def test_video_columns_decode(tmp_path):
     ds = LeRobotDataset(root)
     for i in range(10):
         assert np.abs(ds.image("observation.images.top", i).astype(int) - frames[i]).mean() < 3, i
+
+
+def test_load_a_subset_of_features(good_v21, tmp_path):
+    root = _copy(good_v21, tmp_path / "subset")
+    _rewrite(root / EP1, _drop_state)  # broken column, but not one we load
+    ds = LeRobotDataset(root, keys=["image", "actions"])
+    assert list(ds.features) == ["image", "actions"] and ds.camera_keys == ["image"]
+    with pytest.raises(KeyError, match="not a numeric feature"):
+        ds.numeric("state")
+    with pytest.raises(DatasetError, match=r"no feature\(s\) \['depth'\]"):
+        LeRobotDataset(root, keys=["depth"])

@@ -192,3 +192,17 @@ def test_prepare_observation_matches_loader(dataset, stats):
         np.testing.assert_array_equal(obs[key][0], batch[key][2], err_msg=key)
         assert obs[key].dtype == batch[key].dtype
     assert obs["prompt"] == [batch["prompt"][2]]
+
+
+def test_libero_and_lerobot_names_give_the_same_batches(tmp_path):
+    from driftjax.data.synthetic import write_synthetic_dataset
+
+    batches = {}
+    for naming, version in (("libero", "v2.1"), ("lerobot", "v3.0")):
+        root = write_synthetic_dataset(tmp_path / naming, lengths=(9, 6), naming=naming, version=version, image_size=8)
+        ds = LeRobotDataset(root)
+        loader = DataLoader(ds, batch_size=4, horizon=3, seed=0, image_size=8, prefetch=0)
+        assert loader.feature_map.name == naming
+        batches[naming] = _take(loader, 2)
+    for a, b in zip(batches["libero"], batches["lerobot"], strict=True):
+        _same(a, b)

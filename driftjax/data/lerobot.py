@@ -23,12 +23,13 @@ uint8 frames, see `driftjax.data.loader`).
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import io
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +67,15 @@ class DatasetError(ValueError):
 
 def _is_image(spec: Mapping[str, Any]) -> bool:
     return spec.get("dtype") in IMAGE_DTYPES
+
+
+def _image_hw(spec: Mapping[str, Any]) -> list[int]:
+    """[H, W] of an image feature, whose shape is (H, W, C) or, by its names, (C, H, W).
+    Frames are always decoded to RGB, so the channel count is not compared."""
+    shape, names = list(spec["shape"]), spec.get("names") or []
+    if len(shape) == 3 and names and str(names[0]).startswith("channel"):
+        return shape[1:3]
+    return shape[:2]
 
 
 def _encode_png(img: np.ndarray) -> bytes:
@@ -176,6 +186,7 @@ class LeRobotWriter:
         Only `image` (PNG in parquet) image features can be written; `video` is read only.
       robot_type: free text recorded in info.json (e.g. "panda").
       version: "v2.1" (one parquet file per episode) or "v3.0" (one file for all episodes).
+      encode_threads: threads encoding PNGs (Pillow releases the GIL while encoding).
 
     Usage: `w.add_episode({"image": (T,H,W,3) uint8, "state": (T,8) float32, ...}, task)`
     for each episode, then `w.close()` (or use it as a context manager) to write meta/.
@@ -189,6 +200,7 @@ class LeRobotWriter:
         features: Mapping[str, Mapping[str, Any]],
         robot_type: str,
         version: str = V21,
+        encode_threads: int = 4,
     ):
         if version not in (V21, V30):
             raise ValueError(f"version must be {V21!r} or {V30!r}, got {version!r}")
@@ -237,6 +249,11 @@ class LeRobotWriter:
         self._frames = 0
         self._v3_writer: pq.ParquetWriter | None = None
         self._closed = False
+        self._pool = (
+            concurrent.futures.ThreadPoolExecutor(encode_threads, thread_name_prefix="driftjax-png")
+            if encode_threads > 1
+            else None
+        )
         self.root.mkdir(parents=True, exist_ok=True)
 
     # -- writing -----------------------------------------------------------------------
@@ -283,10 +300,8 @@ class LeRobotWriter:
             x = np.asarray(frames[key])
             image = spec["dtype"] == "image"
             if image:
-                columns[key] = pa.array(
-                    [{"bytes": _encode_png(img), "path": None} for img in x],
-                    type=_arrow_type(spec),
-                )
+                pngs = self._pool.map(_encode_png, x) if self._pool else map(_encode_png, x)
+                columns[key] = pa.array([{"bytes": b, "path": None} for b in pngs], type=_arrow_type(spec))
             else:
                 x = x.astype(spec["dtype"]).reshape((t, *spec["shape"]))
                 columns[key] = _arrow_column(x, spec)
@@ -363,8 +378,7 @@ class LeRobotWriter:
         if not self._episodes:
             raise ValueError("no episodes were added")
         self._closed = True
-        if self._v3_writer is not None:
-            self._v3_writer.close()
+        self._shutdown()
         meta = self.root / "meta"
         meta.mkdir(parents=True, exist_ok=True)
         (meta / "info.json").write_text(json.dumps(self._info(), indent=2))
@@ -422,14 +436,22 @@ class LeRobotWriter:
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.table(cols), path)
 
+    def _shutdown(self):
+        if self._v3_writer is not None:
+            self._v3_writer.close()
+            self._v3_writer = None
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
     def __enter__(self) -> LeRobotWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb):
         if exc_type is None:
             self.close()
-        elif self._v3_writer is not None:
-            self._v3_writer.close()
+        else:
+            self._shutdown()
 
 
 # ---------------------------------------------------------------------------------------
@@ -529,9 +551,16 @@ class LeRobotDataset:
     declared length, frame indices that are not 0..T-1, or an episode shorter than
     `min_episode_length`.
 
+    Args:
+      root: the dataset directory.
+      min_episode_length: episodes shorter than this are an error.
+      keys: features to load (default: all); the others are not read or checked, which
+        saves RAM when a dataset carries cameras the policy does not use.
+
     Attributes:
       root, version ("v2.1" / "v3.0" / ...), fps, info (meta/info.json), features
-        (name -> spec, without the standard columns), tasks (list, by task_index),
+        (name -> spec of the loaded features, without the standard columns), tasks (list,
+        by task_index),
         episodes (list of EpisodeInfo, rows of an episode are contiguous), num_frames.
       episode_index, frame_index, task_index: (num_frames,) int64 arrays.
 
@@ -539,7 +568,13 @@ class LeRobotDataset:
     for all frames, `image(key, i)` decodes one camera frame.
     """
 
-    def __init__(self, root: str | os.PathLike, *, min_episode_length: int = 1):
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        *,
+        min_episode_length: int = 1,
+        keys: Sequence[str] | None = None,
+    ):
         self.root = Path(root)
         info_path = self.root / "meta" / "info.json"
         self.info: dict[str, Any] = _read_json(info_path)
@@ -548,7 +583,13 @@ class LeRobotDataset:
             if key not in self.info:
                 raise DatasetError(f"{info_path}: no {key!r} entry")
         self.fps = float(self.info["fps"])
-        self.features = {k: v for k, v in self.info["features"].items() if k not in STANDARD_FEATURES}
+        declared = {k: v for k, v in self.info["features"].items() if k not in STANDARD_FEATURES}
+        if keys is not None:
+            unknown = sorted(set(keys) - set(declared))
+            if unknown:
+                raise DatasetError(f"{info_path}: no feature(s) {unknown}; declared: {sorted(declared)}")
+            declared = {k: v for k, v in declared.items() if k in set(keys)}
+        self.features = declared
         for key, spec in self.features.items():
             if "dtype" not in spec or "shape" not in spec:
                 raise DatasetError(f"{info_path}: feature {key!r} lacks 'dtype' or 'shape'")
@@ -713,7 +754,7 @@ class LeRobotDataset:
         # Decoding every frame at open would cost seconds; the first frame of each file
         # catches a wrong resolution, and `image()` checks every frame it decodes.
         img = self._decode(data[0].as_py(), where, key)
-        if list(img.shape) != list(spec["shape"]):
+        if list(img.shape[:2]) != _image_hw(spec):
             raise DatasetError(
                 f"{where}: image column {key!r} holds {list(img.shape)} frames, declared {list(spec['shape'])}"
             )
@@ -728,7 +769,6 @@ class LeRobotDataset:
     def _assemble(self, parts: list[dict[str, Any]]):
         parts.sort(key=lambda p: p["episodes"][0][0])
         episodes, start = [], 0
-        self._row_file: list[str] = []
         for p in parts:
             for e, length, task in p["episodes"]:
                 episodes.append(EpisodeInfo(index=e, length=length, start=start, task=task, file=p["file"]))
@@ -786,7 +826,7 @@ class LeRobotDataset:
         if spec["dtype"] == "video":
             path, t0 = self._video_ref[key][int(self.episode_index[i])]
             img = video_lib.read_video_frame(path, t0 + float(self.frame_index[i]) / self.fps, self.fps, key)
-            got = list(img.shape)
+            got = list(img.shape[:2])
         else:
             try:
                 img = Image.open(io.BytesIO(self._images[key][int(i)].as_py()))
@@ -795,11 +835,11 @@ class LeRobotDataset:
                     img = img.convert("RGB")
             except Exception as e:  # noqa: BLE001 (Pillow raises several types)
                 raise DatasetError(f"{where}: image column {key!r} has undecodable bytes ({e})") from None
-            got = [img.size[1], img.size[0], 3]
-        if got != list(spec["shape"]):
+            got = [img.size[1], img.size[0]]
+        if got != _image_hw(spec):
             raise DatasetError(
                 f"{where}: image column {key!r} frame {int(self.frame_index[i])} of episode "
-                f"{int(self.episode_index[i])} is {got}, declared {list(spec['shape'])}"
+                f"{int(self.episode_index[i])} is {got + [3]}, declared {list(spec['shape'])}"
             )
         if size is not None:
             return resize_image(img, size)
