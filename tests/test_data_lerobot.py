@@ -264,3 +264,14 @@ def test_load_a_subset_of_features(good_v21, tmp_path):
         ds.numeric("state")
     with pytest.raises(DatasetError, match=r"no feature\(s\) \['depth'\]"):
         LeRobotDataset(root, keys=["depth"])
+
+
+def test_v30_tasks_written_as_a_pandas_index(tmp_path):
+    """LeRobot writes meta/tasks.parquet from a pandas frame indexed by the task string."""
+    root = write_synthetic_dataset(tmp_path / "ds", lengths=(3, 4), version="v3.0", image_size=8)
+    table = pa.table({"task_index": [1, 0], "__index_level_0__": ["put the bowl on the plate", "pick up the red cube"]})
+    meta = {b"pandas": json.dumps({"index_columns": ["__index_level_0__"], "columns": []}).encode()}
+    pq.write_table(table.replace_schema_metadata(meta), root / "meta/tasks.parquet")
+    ds = LeRobotDataset(root)
+    assert ds.tasks == ["pick up the red cube", "put the bowl on the plate"]
+    assert ds.prompt(5) == "put the bowl on the plate"

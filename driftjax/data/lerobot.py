@@ -650,8 +650,13 @@ class LeRobotDataset:
 
     def _load_v3(self):
         meta = self.root / "meta"
-        tt = _read_parquet(meta / "tasks.parquet").to_pydict()
-        task_col = next((c for c in ("task", "__index_level_0__") if c in tt), None)
+        table = _read_parquet(meta / "tasks.parquet")
+        tt = table.to_pydict()
+        # LeRobot writes the task strings as the pandas index of the table: a column named
+        # after the index ("task") or, unnamed, the one pandas' metadata lists.
+        pandas_meta = json.loads((table.schema.metadata or {}).get(b"pandas", b"{}"))
+        index_cols = [c for c in pandas_meta.get("index_columns", []) if isinstance(c, str)]
+        task_col = next((c for c in ("task", *index_cols, "__index_level_0__") if c in tt), None)
         if task_col is None or "task_index" not in tt:
             raise DatasetError(f"{meta / 'tasks.parquet'}: needs columns 'task' and 'task_index'")
         tasks = dict(zip((int(i) for i in tt["task_index"]), (str(t) for t in tt[task_col])))
