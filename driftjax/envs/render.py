@@ -564,21 +564,20 @@ def render_cameras(
     camera_ids: Sequence[int],
     height: int,
     width: int,
-    **kwargs,
+    *,
+    geom_groups: Sequence[int] | None = DEFAULT_GEOM_GROUPS,
+    geom_ids: Sequence[int] | None = None,
+    style: RenderStyle = RenderStyle(),
 ) -> jax.Array:
   """(len(camera_ids), height, width, 3) uint8 images of several cameras of one ``d``.
 
-  Keyword arguments as for ``render``.
+  Arguments as for ``render``; camera_ids is a static tuple of ints.
   """
   if len(camera_ids) == 0:
     raise ValueError("render_cameras: camera_ids is empty")
   for c in camera_ids:
     _check_camera(m, int(c), height, width)
-  geom_groups = _tuple(kwargs.pop("geom_groups", DEFAULT_GEOM_GROUPS))
-  geom_ids = _tuple(kwargs.pop("geom_ids", None))
-  style = kwargs.pop("style", RenderStyle())
-  if kwargs:
-    raise TypeError(f"render_cameras: unexpected arguments {sorted(kwargs)}")
+  geom_groups, geom_ids = _tuple(geom_groups), _tuple(geom_ids)
   # A vmap over (traced) camera ids traces and compiles the caster once, not once per camera.
   one = lambda c: _render_one(m, d, c, height, width, geom_groups, geom_ids, style)
   return jax.vmap(one)(jnp.asarray(camera_ids, jnp.int32))
