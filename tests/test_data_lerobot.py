@@ -275,3 +275,32 @@ def test_v30_tasks_written_as_a_pandas_index(tmp_path):
     ds = LeRobotDataset(root)
     assert ds.tasks == ["pick up the red cube", "put the bowl on the plate"]
     assert ds.prompt(5) == "put the bowl on the plate"
+
+
+def test_open_dataset_skips_unused_columns(good_v21, tmp_path, monkeypatch):
+    from driftjax.data import open_dataset
+
+    root = _copy(good_v21, tmp_path / "extra")
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["observation.images.top"] = {"dtype": "video", "shape": [8, 8, 3], "names": None}
+    (root / "meta/info.json").write_text(json.dumps(info))
+    monkeypatch.setitem(sys.modules, "av", None)
+    monkeypatch.setitem(sys.modules, "imageio", None)
+    ds, fm = open_dataset(root)  # the video column is not LIBERO's: never decoded
+    assert fm.name == "libero" and "observation.images.top" not in ds.features
+    assert ds.num_frames == 17
+
+
+def test_cli_check_and_stats(good_v21, tmp_path, capsys):
+    from driftjax.data.__main__ import main
+    from driftjax.data import load_norm_stats
+
+    assert main(["check", str(good_v21)]) == 0
+    out = capsys.readouterr().out
+    assert "LeRobot v2.1" in out and "3 episodes, 17 frames" in out and "feature map 'libero'" in out
+    assert main(["stats", str(good_v21), "--out", str(tmp_path / "ns.json")]) == 0
+    assert load_norm_stats(tmp_path / "ns.json")["actions"].dim == 7
+    bad = _copy(good_v21, tmp_path / "bad")
+    _rewrite(bad / EP1, _drop_last_rows)
+    assert main(["check", str(bad)]) == 1
+    assert "episode_000001.parquet: episode 1 has 6 frames" in capsys.readouterr().err

@@ -3,8 +3,8 @@
 See docs/data.md for the formats, the batch dict and the resume semantics.
 """
 
-from driftjax.data.features import LIBERO, FeatureMap, detect_feature_map
-from driftjax.data.lerobot import DatasetError, EpisodeInfo, LeRobotDataset, LeRobotWriter
+from driftjax.data.features import LIBERO, FeatureMap, detect_feature_map, open_dataset
+from driftjax.data.lerobot import DatasetError, EpisodeInfo, LeRobotDataset, LeRobotWriter, read_info
 from driftjax.data.loader import DataLoader
 from driftjax.data.normalize import (
     FeatureStats,
@@ -33,8 +33,10 @@ __all__ = [
     "detect_feature_map",
     "load_norm_stats",
     "normalize",
+    "open_dataset",
     "pad_to_dim",
     "prepare_observation",
+    "read_info",
     "resize_image",
     "save_norm_stats",
     "unnormalize",

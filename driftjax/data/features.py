@@ -105,3 +105,25 @@ def detect_feature_map(
         "(observation.images.*, observation.state, action). Pass a feature map override, e.g. "
         "{'cameras': [...], 'state': ..., 'actions': ...}."
     )
+
+
+def open_dataset(root, feature_map=None, **kwargs):
+    """Opens a LeRobot dataset loading only the columns the policy uses.
+
+    The feature map is decided from meta/info.json first, so unused cameras (or a video
+    column nobody needs) are neither read nor decoded.
+
+    Args:
+      root: dataset directory.
+      feature_map: override for `detect_feature_map`.
+      **kwargs: passed to `LeRobotDataset` (e.g. `min_episode_length`).
+    Returns:
+      (dataset, feature_map).
+    """
+    from driftjax.data.lerobot import STANDARD_FEATURES, LeRobotDataset, read_info  # noqa: PLC0415
+
+    info = read_info(root)
+    declared = {k: v for k, v in info["features"].items() if k not in STANDARD_FEATURES}
+    fm = detect_feature_map(declared, feature_map, where=str(root))
+    ds = LeRobotDataset(root, keys=[*fm.cameras, fm.state, fm.actions], **kwargs)
+    return ds, fm

@@ -479,6 +479,16 @@ def _read_json(path: Path) -> Any:
         raise DatasetError(f"{path}: not valid JSON ({e})") from None
 
 
+def read_info(root: str | os.PathLike) -> dict[str, Any]:
+    """meta/info.json of the dataset at `root`, checked for `fps` and `features`."""
+    path = Path(root) / "meta" / "info.json"
+    info = _read_json(path)
+    for key in ("fps", "features"):
+        if key not in info:
+            raise DatasetError(f"{path}: no {key!r} entry")
+    return info
+
+
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         raise DatasetError(f"{path}: file is missing")
@@ -490,6 +500,13 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
             except json.JSONDecodeError as e:
                 raise DatasetError(f"{path}: line {n} is not valid JSON ({e})") from None
     return rows
+
+
+def _episode_fields(row: Mapping[str, Any], where: Path) -> tuple[int, int]:
+    try:
+        return int(row["episode_index"]), int(row["length"])
+    except (KeyError, TypeError, ValueError):
+        raise DatasetError(f"{where}: episode entry {dict(row)!r} lacks an integer 'episode_index' or 'length'") from None
 
 
 def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
@@ -577,11 +594,8 @@ class LeRobotDataset:
     ):
         self.root = Path(root)
         info_path = self.root / "meta" / "info.json"
-        self.info: dict[str, Any] = _read_json(info_path)
+        self.info: dict[str, Any] = read_info(self.root)
         self.version = str(self.info.get("codebase_version", ""))
-        for key in ("fps", "features"):
-            if key not in self.info:
-                raise DatasetError(f"{info_path}: no {key!r} entry")
         self.fps = float(self.info["fps"])
         declared = {k: v for k, v in self.info["features"].items() if k not in STANDARD_FEATURES}
         if keys is not None:
@@ -628,9 +642,12 @@ class LeRobotDataset:
 
     def _load_v2(self):
         meta = self.root / "meta"
-        tasks = {int(r["task_index"]): str(r["task"]) for r in _read_jsonl(meta / "tasks.jsonl")}
+        try:
+            tasks = {int(r["task_index"]): str(r["task"]) for r in _read_jsonl(meta / "tasks.jsonl")}
+        except (KeyError, TypeError, ValueError) as e:
+            raise DatasetError(f"{meta / 'tasks.jsonl'}: every line needs 'task_index' and 'task' ({e!r})") from None
         self.tasks = [tasks[i] for i in sorted(tasks)]
-        eps = sorted(_read_jsonl(meta / "episodes.jsonl"), key=lambda r: int(r["episode_index"]))
+        eps = sorted(_read_jsonl(meta / "episodes.jsonl"), key=lambda r: _episode_fields(r, meta / "episodes.jsonl"))
         if not eps:
             raise DatasetError(f"{meta / 'episodes.jsonl'}: no episodes")
         template = self.info.get("data_path", V21_DATA_PATH)
@@ -638,7 +655,7 @@ class LeRobotDataset:
         vtemplate = self.info.get("video_path") or V21_VIDEO_PATH
         parts = []
         for r in eps:
-            e, length = int(r["episode_index"]), int(r["length"])
+            e, length = _episode_fields(r, meta / "episodes.jsonl")
             rel = template.format(episode_chunk=e // chunks, episode_index=e)
             ep_tasks = r.get("tasks") or []
             task = str(ep_tasks[0]) if ep_tasks else ""
@@ -700,12 +717,19 @@ class LeRobotDataset:
         """Reads and validates one data file holding `episodes` [(index, length, task)]."""
         path = self.root / rel
         where = str(path)
-        table = _read_parquet(path)
+        if not path.exists():
+            raise DatasetError(f"{where}: file is missing")
+        try:
+            present = set(pq.read_schema(path).names)
+        except (pa.ArrowInvalid, OSError) as e:
+            raise DatasetError(f"{where}: cannot read parquet ({e})") from None
         stored = [k for k, s in self.features.items() if s["dtype"] != "video"]
         required = stored + ["episode_index", "frame_index"]
-        missing = [c for c in required if c not in table.column_names]
+        missing = [c for c in required if c not in present]
         if missing:
             raise DatasetError(f"{where}: missing column(s) {missing} (declared in meta/info.json)")
+        # Only the columns in use are read: other cameras can be most of a file.
+        table = _read_parquet(path, required + (["task_index"] if "task_index" in present else []))
         ep_col = _numeric(table.column("episode_index"), (1,), where, "episode_index")[:, 0].astype(np.int64)
         fr_col = _numeric(table.column("frame_index"), (1,), where, "frame_index")[:, 0].astype(np.int64)
         order = np.lexsort((fr_col, ep_col))
@@ -758,6 +782,8 @@ class LeRobotDataset:
     def _check_image_shape(self, data: pa.Array, spec: Mapping[str, Any], where: str, key: str):
         # Decoding every frame at open would cost seconds; the first frame of each file
         # catches a wrong resolution, and `image()` checks every frame it decodes.
+        if len(data) == 0:
+            return
         img = self._decode(data[0].as_py(), where, key)
         if list(img.shape[:2]) != _image_hw(spec):
             raise DatasetError(
@@ -772,7 +798,8 @@ class LeRobotDataset:
             raise DatasetError(f"{where}: image column {key!r} has undecodable bytes ({e})") from None
 
     def _assemble(self, parts: list[dict[str, Any]]):
-        parts.sort(key=lambda p: p["episodes"][0][0])
+        # Parts arrive ordered by their first episode (v2: one episode each; v3: files in
+        # the order of the sorted episode table), which fixes the row order.
         episodes, start = [], 0
         for p in parts:
             for e, length, task in p["episodes"]:
