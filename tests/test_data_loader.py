@@ -206,3 +206,26 @@ def test_libero_and_lerobot_names_give_the_same_batches(tmp_path):
         batches[naming] = _take(loader, 2)
     for a, b in zip(batches["libero"], batches["lerobot"], strict=True):
         _same(a, b)
+
+
+def test_corrupt_image_surfaces_through_prefetch(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from driftjax.data import DatasetError
+    from driftjax.data.synthetic import write_synthetic_dataset
+
+    root = write_synthetic_dataset(tmp_path / "ds", lengths=(6, 6), image_size=8)
+    path = root / "data/chunk-000/episode_000001.parquet"
+    t = pq.read_table(path)
+    rows = t.column("image").to_pylist()
+    rows[3] = {"bytes": b"\x89PNG not really", "path": None}  # frame 0 stays valid: opens fine
+    i = t.schema.get_field_index("image")
+    pq.write_table(t.set_column(i, "image", pa.array(rows, t.schema.field(i).type)), path)
+    ds = LeRobotDataset(root)
+    loader = DataLoader(ds, batch_size=4, horizon=2, seed=0, image_size=8, shuffle=False, prefetch=2)
+    it = iter(loader)
+    next(it), next(it)  # rows 0..7 are fine
+    with pytest.raises(DatasetError, match=r"episode_000001\.parquet: image column 'image' has undecodable bytes"):
+        next(it)  # rows 8..11 hold episode 1 frame 3
+    assert loader.state_dict()["index"] == 2

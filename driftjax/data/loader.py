@@ -139,7 +139,7 @@ class DataLoader:
         self._cached = np.zeros((n, len(cams)), bool)
 
         self._epoch, self._index = 0, 0
-        self._order_epoch, self._order = -1, None
+        self._order: tuple[int, np.ndarray] | None = None  # (epoch, permutation), swapped atomically
         self._active_stop: threading.Event | None = None
         self._pool = (
             concurrent.futures.ThreadPoolExecutor(self.num_workers, thread_name_prefix="driftjax-decode")
@@ -198,14 +198,16 @@ class DataLoader:
 
     def epoch_order(self, epoch: int) -> np.ndarray:
         """(N,) dataset rows in the order epoch `epoch` visits them."""
-        if epoch != self._order_epoch:
-            if self.shuffle:
-                rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch]))
-                order = rng.permutation(self.num_frames)
-            else:
-                order = np.arange(self.num_frames)
-            self._order_epoch, self._order = epoch, order
-        return self._order
+        cached = self._order
+        if cached is not None and cached[0] == epoch:
+            return cached[1]
+        if self.shuffle:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, epoch]))
+            order = rng.permutation(self.num_frames)
+        else:
+            order = np.arange(self.num_frames)
+        self._order = (epoch, order)
+        return order
 
     def batch_rows(self, epoch: int, index: int) -> np.ndarray:
         """Dataset rows of this process's slice of global batch `index` of `epoch`."""
