@@ -107,28 +107,27 @@ def _hf_feature(spec: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _arrow_type(spec: Mapping[str, Any]) -> pa.DataType:
+    """Arrow type of a feature column: the image struct, a scalar, or fixed-size lists
+    nested like the shape (what `datasets` writes for `Sequence(length=n)`)."""
     if spec["dtype"] == "image":
         return pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-    base = pa.from_numpy_dtype(np.dtype(spec["dtype"]))
+    t = pa.from_numpy_dtype(np.dtype(spec["dtype"]))
     shape = list(spec["shape"])
     if shape == [1]:
-        return base
-    t = base
-    for _ in shape:
-        t = pa.list_(t)
+        return t
+    for n in reversed(shape):
+        t = pa.list_(t, n)
     return t
 
 
 def _arrow_column(values: np.ndarray, spec: Mapping[str, Any]) -> pa.Array:
-    """(T, *shape) numpy -> one Arrow column (nested lists for vector features)."""
+    """(T, *shape) numpy -> one Arrow column of `_arrow_type(spec)`."""
     shape = list(spec["shape"])
+    arr: pa.Array = pa.array(values.reshape(-1), type=pa.from_numpy_dtype(np.dtype(spec["dtype"])))
     if shape == [1]:
-        return pa.array(values.reshape(-1), type=_arrow_type(spec))
-    flat = pa.array(values.reshape(-1), type=pa.from_numpy_dtype(np.dtype(spec["dtype"])))
-    arr: pa.Array = flat
+        return arr
     for n in reversed(shape):
-        offsets = pa.array(np.arange(0, len(arr) + 1, n, dtype=np.int32))
-        arr = pa.ListArray.from_arrays(offsets, arr)
+        arr = pa.FixedSizeListArray.from_arrays(arr, n)
     return arr
 
 
