@@ -229,3 +229,11 @@ def test_corrupt_image_surfaces_through_prefetch(tmp_path):
     with pytest.raises(DatasetError, match=r"episode_000001\.parquet: image column 'image' has undecodable bytes"):
         next(it)  # rows 8..11 hold episode 1 frame 3
     assert loader.state_dict()["index"] == 2
+
+
+def test_norm_stats_must_match_the_data(dataset, stats):
+    from driftjax.data import NormStats
+
+    wrong = NormStats({"state": stats["actions"], "actions": stats["actions"]})  # 7 dims for an 8-dim state
+    with pytest.raises(ValueError, match="state has 8 dims but the norm stats have 7"):
+        _loader(dataset, wrong)

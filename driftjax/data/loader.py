@@ -125,6 +125,12 @@ class DataLoader:
         # Normalize and pad the numeric columns once; batches then only gather rows.
         state = dataset.numeric(self.feature_map.state).reshape(n, -1)
         actions = dataset.numeric(self.feature_map.actions).reshape(n, -1)
+        for name, x in (("state", state), ("actions", actions)):
+            if self.norm_stats[name].dim != x.shape[1]:
+                raise ValueError(
+                    f"{dataset.root}: {name} has {x.shape[1]} dims but the norm stats have "
+                    f"{self.norm_stats[name].dim} (stats from another dataset?)"
+                )
         self._state, self._state_mask = transforms.pad_to_dim(normalize(state, self.norm_stats["state"]), model_dim)
         self._actions, self._dim_mask = transforms.pad_to_dim(
             normalize(actions, self.norm_stats["actions"]), model_dim
