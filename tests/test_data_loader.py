@@ -165,6 +165,12 @@ def test_process_sharding_partitions_the_global_batch(dataset, stats):
             else:
                 assert parts[0].shape[0] == B // 2
                 np.testing.assert_array_equal(np.concatenate(parts), v, err_msg=k)
+    # Positions count global batches: a 2-process run resumes on 1 process (and back).
+    shard = _loader(dataset, stats, process_index=1, process_count=2)
+    _take(shard, 3)
+    single_resumed = _loader(dataset, stats)
+    single_resumed.load_state_dict(shard.state_dict())
+    _same(_take(single_resumed, 1)[0], _take(_loader(dataset, stats), 4)[3])
     with pytest.raises(ValueError, match="does not split over 3 processes"):
         _loader(dataset, stats, process_count=3)
 

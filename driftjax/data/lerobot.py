@@ -140,13 +140,12 @@ class _StatsAccumulator:
         self.values: list[np.ndarray] = []  # numeric features only: exact quantiles
 
     def add(self, x: np.ndarray, image: bool):
+        count = x.shape[0]
         if image:
             # (T, H, W, C) -> samples of C channels in [0, 1]; a spatial stride keeps it cheap.
-            count = x.shape[0]
             x = x[:, ::4, ::4].reshape(-1, x.shape[-1]).astype(np.float64) / 255.0
         else:
-            count = x.shape[0]
-            x = x.reshape(x.shape[0], -1).astype(np.float64)
+            x = x.reshape(count, -1).astype(np.float64)
             self.values.append(x)
         s1, s2, lo, hi = x.sum(0), (x * x).sum(0), x.min(0), x.max(0)
         if self.s1 is None:
