@@ -8,6 +8,7 @@ def get_config():
     c.name = "tiny"
     c.model.preset = "tiny"
     c.model.dtype = "float32"
+    c.model.max_token_len = 96  # byte tokens: instruction + discretized state
     c.drift.num_siblings = 4
     c.train.steps = 20
     c.train.batch_size = 8

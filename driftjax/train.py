@@ -24,6 +24,7 @@ import optax
 
 from driftjax import checkpoint as ckpt_lib
 from driftjax import configlib, inputs, models, objectives, sharding
+from driftjax.compile_cache import enable_compilation_cache
 from driftjax.data import DataLoader, LeRobotDataset, NormStats, save_norm_stats
 
 
@@ -243,6 +244,77 @@ def prepare_data(config):
     return path
 
 
+@dataclasses.dataclass
+class TrainingParts:
+    """What a run needs to start: the abstract state, its shardings, init and step."""
+
+    abstract_state: dict  # ShapeDtypeStructs with shardings
+    state_shardings: dict
+    init_state: Any  # () -> state, placed on the mesh
+    step_fn: Any  # jitted (state, batch) -> (state, metrics)
+    all_finite: Any  # jitted params -> bool
+
+
+def build_training(config, model_config, mesh) -> TrainingParts:
+    """Abstract state, shardings, initializer and the jitted sharded train step of a config.
+
+    The state is ``{"step", "rng" (raw key data), "params", "ema_params", "opt_state"}``.
+    """
+    key = jax.random.key(config.seed)
+    k_params, k_rng = jax.random.split(key)
+    shapes = jax.eval_shape(lambda k: models.init_params(model_config, k, method=config.method), k_params)
+    tx = make_optimizer(config, shapes)
+    schedule = learning_rate_schedule(config)
+    abstract_state = {
+        "step": jax.ShapeDtypeStruct((), jnp.int32),
+        "rng": jax.eval_shape(lambda: jax.random.key_data(k_rng)),
+        "params": shapes,
+        "ema_params": shapes,
+        "opt_state": jax.eval_shape(tx.init, shapes),
+    }
+    state_sh = sharding.tree_shardings(abstract_state, mesh, config.train.min_shard_size)
+    abstract_state = jax.tree.map(
+        lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), abstract_state, state_sh
+    )
+
+    def init_state():
+        params = initial_params(config, model_config, k_params, mesh, state_sh["params"])
+        state = {
+            "step": jnp.zeros((), jnp.int32),
+            "rng": jax.random.key_data(k_rng),
+            "params": params,
+            "ema_params": jax.tree.map(jnp.copy, params),
+            "opt_state": jax.jit(tx.init, out_shardings=state_sh["opt_state"])(params),
+        }
+        return jax.device_put(state, state_sh)
+
+    loss_fn = objectives.make_loss(
+        config.method,
+        model_config,
+        geometry=config.drift.geometry,
+        num_siblings=config.drift.num_siblings,
+        temperatures=tuple(config.drift.temperatures),
+        freeze_backbone=config.train.freeze_backbone,
+    )
+    train_step = make_train_step(loss_fn, tx, schedule, config.train.ema_decay)
+
+    def step_with_raw_rng(state, batch):
+        state = dict(state, rng=jax.random.wrap_key_data(state["rng"]))
+        new_state, metrics = train_step(state, batch)
+        return dict(new_state, rng=jax.random.key_data(new_state["rng"])), metrics
+
+    step_fn = jax.jit(
+        step_with_raw_rng,
+        in_shardings=(state_sh, sharding.batch_sharding(mesh)),
+        out_shardings=(state_sh, sharding.replicated(mesh)),
+        donate_argnums=(0,),
+    )
+    all_finite = jax.jit(
+        lambda p: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(p)]))
+    )
+    return TrainingParts(abstract_state, state_sh, init_state, step_fn, all_finite)
+
+
 def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     """Runs (or resumes) a training run; returns a summary dict (final step, metrics, run_dir)."""
     validate(config)
@@ -289,60 +361,18 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
         loader.load_state_dict(meta["data_position"])
     tokenizer = models.tokenizer.get_tokenizer(config.data.tokenizer, config.data.tokenizer_path or None)
 
-    key = jax.random.key(config.seed)
-    k_params, k_rng = jax.random.split(key)
-    shapes = jax.eval_shape(lambda k: models.init_params(model_config, k, method=config.method), k_params)
-    tx = make_optimizer(config, shapes)
-    schedule = learning_rate_schedule(config)
-    abstract_state = {
-        "step": jax.ShapeDtypeStruct((), jnp.int32),
-        "rng": jax.eval_shape(lambda: jax.random.key_data(k_rng)),
-        "params": shapes,
-        "ema_params": shapes,
-        "opt_state": jax.eval_shape(tx.init, shapes),
-    }
-    state_sh = sharding.tree_shardings(abstract_state, mesh, config.train.min_shard_size)
+    parts = build_training(config, model_config, mesh)
+    state_sh, step_fn = parts.state_shardings, parts.step_fn
     if meta is not None:
-        abstract = jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), abstract_state, state_sh)
-        state, _ = checkpointer.restore(abstract, latest)
+        state, _ = checkpointer.restore(parts.abstract_state, latest)
         start_step = int(state["step"])
         print(f"resumed {run_dir} at step {start_step}", flush=True)
     else:
-        params = initial_params(config, model_config, k_params, mesh, state_sh["params"])
-        state = {
-            "step": jnp.zeros((), jnp.int32),
-            "rng": jax.random.key_data(k_rng),
-            "params": params,
-            "ema_params": jax.tree.map(jnp.copy, params),
-            "opt_state": jax.jit(tx.init, out_shardings=state_sh["opt_state"])(params),
-        }
-        state = jax.device_put(state, state_sh)
+        state = parts.init_state()
         start_step = 0
         if is_main:
             (run_dir / "config.json").write_text(json.dumps(config_json, indent=2))
             save_norm_stats(norm_stats, run_dir / "norm_stats.json")
-
-    loss_fn = objectives.make_loss(
-        config.method,
-        model_config,
-        geometry=config.drift.geometry,
-        num_siblings=config.drift.num_siblings,
-        temperatures=tuple(config.drift.temperatures),
-        freeze_backbone=config.train.freeze_backbone,
-    )
-
-    def step_with_raw_rng(state, batch):
-        state = dict(state, rng=jax.random.wrap_key_data(state["rng"]))
-        new_state, metrics = make_train_step(loss_fn, tx, schedule, config.train.ema_decay)(state, batch)
-        return dict(new_state, rng=jax.random.key_data(new_state["rng"])), metrics
-
-    batch_sh = sharding.batch_sharding(mesh)
-    step_fn = jax.jit(
-        step_with_raw_rng,
-        in_shardings=(state_sh, batch_sh),
-        out_shardings=(state_sh, sharding.replicated(mesh)),
-        donate_argnums=(0,),
-    )
 
     def save(step: int) -> None:
         meta_out = {
@@ -352,6 +382,8 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
             "norm_stats": norm_stats.to_json(),
             "model_config": dataclasses.asdict(model_config),
             "method": config.method,
+            "cameras": list(loader.feature_map.cameras),
+            "num_cameras": loader.num_cameras,
         }
         checkpointer.save(step, state, meta_out)
 
@@ -404,6 +436,11 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
                 progress.update(1)
             if done % config.train.save_every == 0 or done == total:
                 check_finite()
+                if not bool(parts.all_finite(state["params"])):
+                    raise TrainingError(
+                        f"non-finite parameters after step {done}; stopping. The last good "
+                        f"checkpoint is step {last_good} in {checkpointer.directory}"
+                    )
                 save(done)
                 last_good = done
     finally:
@@ -430,6 +467,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    enable_compilation_cache()
     try:
         config, rest = configlib.parse_config_args(argv)
     except configlib.ConfigError as err:

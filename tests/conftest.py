@@ -1,17 +1,12 @@
 """Shared test set-up: JAX's persistent compilation cache and GPU-only test selection."""
 
-import os
-
 import jax
 import pytest
 
+from driftjax.compile_cache import enable_compilation_cache
+
 # Compiles dominate the suite's time on the 2-core CI machine; cache them across runs.
-_CACHE_DIR = os.environ.get(
-    "DRIFTJAX_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "driftjax", "jax")
-)
-jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+enable_compilation_cache()
 
 
 def _has_gpu() -> bool:

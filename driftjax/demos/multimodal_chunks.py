@@ -83,10 +83,14 @@ class Generator(nn.Module):
         for _ in range(3):
             h = nn.gelu(nn.Dense(self.width)(h))
         out = nn.Dense(HORIZON * DIMS)(h).reshape((-1, HORIZON, DIMS))
-        # The network works in unit scale; the known channel scales are a fixed output
-        # affine (a data normaliser would do the same job in a real pipeline... but here we
-        # keep raw scales on purpose, so the loss itself must cope with them).
+        # The network works in unit scale and a fixed output affine restores the raw channel
+        # scales: the chunks the loss sees keep their 1000x range, so the drifting geometry
+        # itself has to cope with it (no data normaliser hides it).
         return out * jnp.asarray(CHANNEL_SCALES)
+
+
+def _rounded(x) -> list[float]:
+    return [round(float(v), 3) for v in np.asarray(x)]
 
 
 def evaluate(params, model: Generator, key: jax.Array, coupling: str, num_cond=64, per_cond=64):
@@ -121,10 +125,8 @@ def evaluate(params, model: Generator, key: jax.Array, coupling: str, num_cond=6
     return {
         "energy_distance": float(jnp.mean(energy)),
         "precision": float(jnp.mean(precise)),
-        "channel_precision": np.asarray(jnp.mean(jnp.any(near, axis=1), axis=0)).round(3).tolist(),
-        "mode_A_fraction": np.asarray(
-            jnp.mean(per_mode[:, 0] < per_mode[:, 1], axis=0)
-        ).round(3).tolist(),
+        "channel_precision": _rounded(jnp.mean(jnp.any(near, axis=1), axis=0)),
+        "mode_A_fraction": _rounded(jnp.mean(per_mode[:, 0] < per_mode[:, 1], axis=0)),
     }
 
 

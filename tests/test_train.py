@@ -1,0 +1,159 @@
+"""The training job: configs, resumption after a kill, sharding, checkpoint and NaN safety."""
+
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from driftjax import checkpoint as ckpt_lib
+from driftjax import configlib, inputs, models, train
+from driftjax.data.synthetic import write_synthetic_dataset
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic_dataset(
+        tmp_path_factory.mktemp("data") / "synth", lengths=(30, 25, 40, 20), image_size=32
+    )
+
+
+def _train_cmd(dataset, run_dir, *extra):
+    return [
+        sys.executable, "-m", "driftjax.train", "--config", "tiny",
+        f"--config.data.path={dataset}", f"--config.run_dir={run_dir}",
+        "--config.train.progress=False", *extra,
+    ]
+
+
+def _run(cmd, **kw):
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, **kw)
+
+
+def _final_params(run_dir, step=None):
+    meta = ckpt_lib.load_run_meta(run_dir, step)
+    config = models.get_preset("tiny", **{k: meta["model_config"][k] for k in ("max_token_len", "action_horizon", "dtype")})
+    shapes = jax.eval_shape(lambda k: models.init_params(config, k, method=meta["method"]), jax.random.key(0))
+    ckpt = ckpt_lib.Checkpointer(run_dir)
+    try:
+        return ckpt.restore_params({"params": shapes, "ema_params": shapes}, step), meta
+    finally:
+        ckpt.close()
+
+
+# ---------------------------------------------------------------------------------------
+# Configs.
+
+
+def test_config_names_paths_and_overrides():
+    config, rest = configlib.parse_config_args(
+        ["--config", "tiny", "--config.train.steps=7", "--config.drift.geometry", "chunk", "--resume"]
+    )
+    assert config.train.steps == 7 and config.drift.geometry == "chunk" and rest == ["--resume"]
+    by_path, _ = configlib.parse_config_args(["--config", str(ROOT / "configs" / "tiny.py")])
+    assert by_path.name == "tiny"
+    libero, _ = configlib.parse_config_args(["--config", "libero.py", "--config.init.from=/x"])
+    assert libero.model.preset == "pi05" and libero.drift.num_siblings == 8 and libero.init["from"] == "/x"
+
+
+def test_config_errors_name_the_valid_keys():
+    with pytest.raises(configlib.ConfigError, match=r"train\.steps"):
+        configlib.parse_config_args(["--config", "tiny", "--config.train.stpes=5"])
+    with pytest.raises(configlib.ConfigError, match="expected an int"):
+        configlib.parse_config_args(["--config", "tiny", "--config.train.steps=1e3"])
+    with pytest.raises(configlib.ConfigError, match="not found"):
+        configlib.parse_config_args(["--config", "no_such_config"])
+    result = _run([sys.executable, "-m", "driftjax.train", "--config", "tiny", "--config.trian.steps=1"])
+    assert result.returncode == 2 and "Valid keys" in result.stderr
+
+
+# ---------------------------------------------------------------------------------------
+# Resume after a kill.
+
+
+def test_killed_run_resumes_to_the_same_params(dataset, tmp_path):
+    steps = ["--config.train.steps=160", "--config.train.save_every=20", "--config.train.log_every=20"]
+    straight = _run(_train_cmd(dataset, tmp_path / "straight", *steps))
+    assert straight.returncode == 0, straight.stderr[-3000:]
+
+    killed_dir = tmp_path / "killed"
+    proc = subprocess.Popen(_train_cmd(dataset, killed_dir, *steps), cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        if (killed_dir / "checkpoints" / "40" / "commit_success.txt").exists():
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    last = ckpt_lib.Checkpointer(killed_dir).latest_step()
+    assert last is not None and last < 160, last
+
+    again = _run(_train_cmd(dataset, killed_dir, *steps))
+    assert again.returncode == 1 and "--resume" in again.stderr  # never overwrite a run
+
+    resumed = _run(_train_cmd(dataset, killed_dir, *steps, "--resume"))
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"resumed {killed_dir} at step {last}" in resumed.stdout
+
+    a, meta_a = _final_params(tmp_path / "straight")
+    b, meta_b = _final_params(killed_dir)
+    assert meta_a["step"] == meta_b["step"] == 160
+    assert meta_a["data_position"] == meta_b["data_position"]
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    # A checkpoint from a different config is refused with a clear error...
+    other = _run(_train_cmd(dataset, killed_dir, *steps, "--config.method=flow", "--resume"))
+    assert other.returncode == 1 and "different config" in other.stderr and "method" in other.stderr
+    # ... and so is a damaged one.
+    victim = next(p for p in (killed_dir / "checkpoints" / "160" / "params").rglob("*") if p.is_file() and p.stat().st_size > 0 and "METADATA" not in p.name)
+    victim.write_bytes(b"garbage")
+    broken = _run(_train_cmd(dataset, killed_dir, "--config.train.steps=200", "--resume"))
+    assert broken.returncode == 1 and "cannot be restored" in broken.stderr, broken.stderr[-2000:]
+
+
+# ---------------------------------------------------------------------------------------
+# NaN safety.
+
+
+def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(dataset, tmp_path, monkeypatch):
+    real_model_batch = inputs.model_batch
+    calls = {"n": 0}
+
+    def poisoned(batch, *args, **kwargs):
+        calls["n"] += 1
+        out = real_model_batch(batch, *args, **kwargs)
+        if calls["n"] >= 13:  # the 13th step sees NaN actions
+            out["actions"] = np.full_like(out["actions"], np.nan)
+        return out
+
+    monkeypatch.setattr(inputs, "model_batch", poisoned)
+    config, _ = configlib.parse_config_args(
+        ["--config", "tiny", f"--config.data.path={dataset}", f"--config.run_dir={tmp_path / 'nan'}",
+         "--config.train.progress=False", "--config.train.log_every=1", "--config.train.save_every=5"]
+    )
+    with pytest.raises(train.TrainingError, match=r"at step 13\b.*last good checkpoint is step 10"):
+        train.train(config)
+    params, meta = _final_params(tmp_path / "nan")
+    assert meta["step"] == 10
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(params))
+
+
+# ---------------------------------------------------------------------------------------
+# Sharding.
+
+
+def test_sharded_step_matches_single_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    result = _run([sys.executable, str(ROOT / "tests" / "sharded_step_check.py")], env=env)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert "sharded step matches" in result.stdout
