@@ -23,6 +23,7 @@ cylinder, and measured on CPU it is slower than this caster for the same depth i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from typing import NamedTuple, Sequence
@@ -385,7 +386,12 @@ def camera_rays(
   return d.cam_xpos[camera_id].astype(jnp.float32), dirs
 
 
-def _cast(m, d, origin, dirs, groups, rgba) -> RayHits:
+def _cast(m, d, origin, dirs, groups, rgba):
+  """Nearest hits of rays (origin (3,) or (R, 3), dirs (R, 3)) and what shading needs.
+
+  Returns (RayHits of shape (R,), world hit points (R, 3), hit points in the hit geom's
+  frame (R, 3), hit geom types (R,)).
+  """
   visible = rgba[:, 3] > 0
   dist, gid = _nearest(m, d, groups, visible, origin, dirs)
   hit = gid >= 0
@@ -421,16 +427,20 @@ def cast_rays(
   Args:
     m, d: the MJX model and data (geom poses from ``d.geom_xpos`` / ``d.geom_xmat``).
     origin: (3,) shared ray origin or (R, 3) per-ray origins, metres.
-    dirs: (R, 3) unit ray directions.
+    dirs: (R, 3) unit ray directions (the distance is in units of their length).
     geom_groups: geom groups drawn (static); None draws every group.
     geom_ids: if given, only these geoms are drawn (static tuple).
 
   Returns:
     RayHits with leading shape (R,).
   """
-  groups = _geom_groups_by_type(m, geom_groups, geom_ids)
-  hits, *_ = _cast(m, d, jnp.asarray(origin, jnp.float32), jnp.asarray(dirs, jnp.float32),
-                   groups, _effective_rgba(m))
+  groups = _geom_groups_by_type(m, _tuple(geom_groups), _tuple(geom_ids))
+  origin = jnp.asarray(origin, jnp.float32)
+  dirs = jnp.asarray(dirs, jnp.float32)
+  if origin.shape[-1:] != (3,) or dirs.ndim != 2 or dirs.shape[-1] != 3:
+    raise ValueError(f"cast_rays: want origin (3,) or (R, 3) and dirs (R, 3), got "
+                     f"{origin.shape} and {dirs.shape}")
+  hits, *_ = _cast(m, d, origin, dirs, groups, _effective_rgba(m))
   return hits
 
 
@@ -443,6 +453,9 @@ def _check_camera(m: mjx.Model, camera_id, height: int, width: int) -> None:
   for name, v in (("height", height), ("width", width)):
     if not isinstance(v, (int, np.integer)) or v <= 0:
       raise ValueError(f"render: {name} must be a positive int, got {v!r}")
+
+
+_STATIC = ("height", "width", "geom_groups", "geom_ids", "style")
 
 
 def _cast_camera(m, d, camera_id, height, width, geom_groups, geom_ids):
@@ -469,6 +482,12 @@ def cast_camera(
     RayHits with leading shape (height, width).
   """
   _check_camera(m, camera_id, height, width)
+  return _cast_camera_image(m, d, camera_id, height=height, width=width,
+                            geom_groups=_tuple(geom_groups), geom_ids=_tuple(geom_ids))
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC[:4])
+def _cast_camera_image(m, d, camera_id, height, width, geom_groups, geom_ids):
   (hits, *_), *_ = _cast_camera(m, d, camera_id, height, width, geom_groups, geom_ids)
   return jax.tree.map(lambda x: x.reshape((height, width) + x.shape[1:]), hits)
 
@@ -514,6 +533,9 @@ def _shade(m, d, hits, point, local, gtype, dirs, groups, rgba, style: RenderSty
   return jnp.round(jnp.clip(colour, 0.0, 1.0) * 255.0).astype(jnp.uint8)
 
 
+# Jitted so that an eager call (a picture grid, a notebook) is one compiled program; inside
+# a caller's jit or vmap it is simply inlined.
+@functools.partial(jax.jit, static_argnames=_STATIC)
 def _render_one(m, d, camera_id, height, width, geom_groups, geom_ids, style):
   (hits, point, local, gtype), dirs, groups, rgba = _cast_camera(
       m, d, camera_id, height, width, geom_groups, geom_ids)
@@ -554,8 +576,8 @@ def render(
     (height, width, 3) uint8 image, row 0 at the top.
   """
   _check_camera(m, camera_id, height, width)
-  return _render_one(m, d, camera_id, height, width, _tuple(geom_groups), _tuple(geom_ids),
-                     style)
+  return _render_one(m, d, camera_id, height=height, width=width,
+                     geom_groups=_tuple(geom_groups), geom_ids=_tuple(geom_ids), style=style)
 
 
 def render_cameras(
@@ -579,7 +601,8 @@ def render_cameras(
     _check_camera(m, int(c), height, width)
   geom_groups, geom_ids = _tuple(geom_groups), _tuple(geom_ids)
   # A vmap over (traced) camera ids traces and compiles the caster once, not once per camera.
-  one = lambda c: _render_one(m, d, c, height, width, geom_groups, geom_ids, style)
+  one = lambda c: _render_one(m, d, c, height=height, width=width, geom_groups=geom_groups,
+                              geom_ids=geom_ids, style=style)
   return jax.vmap(one)(jnp.asarray(camera_ids, jnp.int32))
 
 
