@@ -1,0 +1,137 @@
+"""Generate LeRobot-format demonstration datasets with the scripted experts.
+
+    python -m driftjax.envs.generate --suite all --episodes-per-task 50 --out DIR
+
+Per suite, episodes run in batches (every task and random initial state of a batch in one
+jitted ``lax.scan``); only successful episodes are kept, each truncated a few steps after its
+first success. Episodes are written through ``driftjax.data.lerobot.LeRobotWriter`` (v2.1
+layout, images as PNG in parquet like openpi's LIBERO conversion) at 20 fps with features
+"image", "wrist_image" (H, W, 3) uint8, "state" (8,) float32 and "actions" (7,) float32.
+With ``--suite all`` each suite goes to ``DIR/<suite>`` (one dataset per suite, like LIBERO).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from driftjax.envs import expert as ex
+from driftjax.envs import tabletop as tt
+
+EXTRA_STEPS_AFTER_SUCCESS = 5
+
+
+def features(image_size: tuple[int, int]) -> dict:
+  h, w = image_size
+  return {
+      "image": {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channel"]},
+      "wrist_image": {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channel"]},
+      "state": {"dtype": "float32", "shape": (8,), "names": ["state"]},
+      "actions": {"dtype": "float32", "shape": (7,), "names": ["actions"]},
+  }
+
+
+def _make_rollout(suite: tt.Suite, num_steps: int, images: bool):
+  return jax.jit(lambda t, i, k: ex.rollout(suite, t, i, k, num_steps, images=images))
+
+
+def episodes_from_traj(traj: dict, max_len: int | None = None):
+  """Split a batched trajectory (T, B, ...) into successful per-episode frame dicts.
+
+  Yields (batch_index, frames) where frames holds (T_i, ...) numpy arrays truncated
+  ``EXTRA_STEPS_AFTER_SUCCESS`` steps after the first success.
+  """
+  succ = np.asarray(traj["success"])
+  num_steps = succ.shape[0]
+  for b in range(succ.shape[1]):
+    if not succ[:, b].any():
+      continue
+    end = min(int(np.argmax(succ[:, b])) + 1 + EXTRA_STEPS_AFTER_SUCCESS, num_steps)
+    if max_len is not None:
+      end = min(end, max_len)
+    frames = {k: np.asarray(traj[k][:end, b]) for k in ("image", "wrist_image", "state", "actions")
+              if k in traj}
+    yield b, frames
+
+
+def generate_suite(suite_name: str, episodes_per_task: int, out: str, *, image_size: int = 64,
+                   batch_size: int = 50, seed: int = 0, max_attempts: int = 4, progress: bool = True,
+                   writer_factory=None) -> dict:
+  """Generate ``episodes_per_task`` successful demos per task of a suite into ``out``.
+
+  Returns a summary dict: per-task attempted / kept counts.
+  """
+  from tqdm import tqdm
+
+  suite = tt.make_suite(suite_name, image_size)
+  num_tasks = len(suite.tasks)
+  if writer_factory is None:
+    from driftjax.data.lerobot import LeRobotWriter
+
+    writer_factory = lambda root: LeRobotWriter(root, fps=tt.CONTROL_HZ, features=features(suite.image_size),
+                                                 robot_type="panda")
+  writer = writer_factory(out)
+  rollout = _make_rollout(suite, suite.max_steps, images=True)
+  sample = jax.jit(jax.vmap(suite.sample_init))
+  kept = np.zeros(num_tasks, int)
+  tried = np.zeros(num_tasks, int)
+  key = jax.random.key(seed)
+  bar = tqdm(total=num_tasks * episodes_per_task, desc=f"{suite_name}", disable=not progress)
+  # Round-robin over tasks in fixed-size batches (one compiled program for the whole suite).
+  for _ in range(max_attempts * int(np.ceil(episodes_per_task * num_tasks / batch_size)) + num_tasks):
+    need = np.maximum(episodes_per_task - kept, 0)
+    if need.sum() == 0:
+      break
+    # Over-provision tasks that still need episodes (5% margin for failures).
+    want = np.ceil(need * 1.05).astype(int)
+    task_ids = np.repeat(np.arange(num_tasks), want)[:batch_size]
+    if len(task_ids) < batch_size:
+      task_ids = np.concatenate([task_ids, np.resize(task_ids, batch_size - len(task_ids))])
+    key, k1, k2 = jax.random.split(key, 3)
+    tids = jnp.asarray(task_ids, jnp.int32)
+    inits = sample(jax.random.split(k1, batch_size), tids)
+    _, traj = rollout(tids, inits, jax.random.split(k2, batch_size))
+    traj = jax.device_get(traj)
+    for b, frames in episodes_from_traj(traj):
+      t = int(task_ids[b])
+      if kept[t] >= episodes_per_task:
+        continue
+      writer.add_episode(frames, task=suite.tasks[t].instruction)
+      kept[t] += 1
+      bar.update(1)
+    np.add.at(tried, task_ids, 1)
+  bar.close()
+  writer.close()
+  return {"suite": suite_name, "tasks": [t.name for t in suite.tasks], "kept": kept.tolist(),
+          "attempted": tried.tolist()}
+
+
+def main(argv=None):
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--suite", default="all", help="spatial | object | goal | long | all")
+  p.add_argument("--episodes-per-task", type=int, default=50)
+  p.add_argument("--out", required=True)
+  p.add_argument("--image-size", type=int, default=64, help="square camera resolution (64 on CPU; 128/224 on GPU)")
+  p.add_argument("--batch-size", type=int, default=50, help="episodes per jitted rollout")
+  p.add_argument("--seed", type=int, default=0)
+  args = p.parse_args(argv)
+  names = tt.SUITE_NAMES if args.suite == "all" else tuple(args.suite.split(","))
+  for n in names:
+    if n not in tt.SUITE_NAMES:
+      raise SystemExit(f"unknown suite {n!r}; expected one of {tt.SUITE_NAMES} or 'all'")
+  for n in names:
+    root = os.path.join(args.out, n) if len(names) > 1 or args.suite == "all" else args.out
+    t0 = time.time()
+    summary = generate_suite(n, args.episodes_per_task, root, image_size=args.image_size,
+                             batch_size=args.batch_size, seed=args.seed)
+    print(f"{n}: kept {sum(summary['kept'])} episodes ({summary['kept']}) of "
+          f"{sum(summary['attempted'])} attempted in {time.time() - t0:.0f} s -> {root}")
+
+
+if __name__ == "__main__":
+  main()
