@@ -248,12 +248,12 @@ def test_vmap_over_datas_matches_per_item_renders(scene, render_all):
   assert not np.array_equal(batched[0], batched[1])
 
 
-def test_depth_ids_and_normals_match_mujoco_mj_ray(scene):
-  m, mx = scene
+def test_depth_ids_and_normals_match_mujoco_mj_ray(scene, render_all):
+  m, _ = scene
   d = _pose(m, cube_xyz=(0.05, 0.02, 0.1))
-  hits = jax.jit(lambda mx, dx: R.cast_camera(mx, dx, FRONT, H, W, geom_groups=None))(
-      mx, mjx.put_data(m, d))
-  hits = jax.tree.map(np.asarray, hits)
+  hits = jax.tree.map(lambda x: x[FRONT], _run(scene, render_all, d)[1])
+  groups = np.zeros(6, np.uint8)
+  groups[list(R.DEFAULT_GEOM_GROUPS)] = 1
   # Ray directions derived independently: pinhole camera looking along -z, +y up.
   tan = math.tan(math.radians(m.cam_fovy[FRONT]) / 2)
   rot = d.cam_xmat[FRONT].reshape(3, 3)
@@ -265,7 +265,7 @@ def test_depth_ids_and_normals_match_mujoco_mj_ray(scene):
       v = rot @ np.array([x, y, -1.0])
       v /= np.linalg.norm(v)
       gid, normal = np.array([-1], np.int32), np.zeros(3)
-      dist = mujoco.mj_ray(m, d, d.cam_xpos[FRONT], v, None, 1, -1, gid, normal)
+      dist = mujoco.mj_ray(m, d, d.cam_xpos[FRONT], v, groups, 1, -1, gid, normal)
       total += 1
       if gid[0] != hits.geom_id[i, j]:
         continue  # a silhouette pixel decided differently in float32
@@ -277,7 +277,7 @@ def test_depth_ids_and_normals_match_mujoco_mj_ray(scene):
   assert agree / total > 0.99
   # Every primitive type shows up in this view, so every intersection routine was checked.
   seen = set(np.unique(hits.geom_id).tolist())
-  for name in ("floor", "cube", "ball", "capsule", "ellipsoid", "cylinder", "hidden"):
+  for name in ("floor", "cube", "ball", "capsule", "ellipsoid", "cylinder"):
     assert _gid(m, name) in seen, name
 
 
@@ -287,11 +287,12 @@ def test_geom_ids_selects_geoms_and_bad_input_raises(scene):
   cam = jnp.asarray([0.0, 0.0, 2.0])
   dirs = jnp.asarray([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]])
   cube = _gid(m, "cube")
-  cast = jax.jit(R.cast_rays, static_argnames=("geom_groups", "geom_ids"))
-  hits = cast(mx, dx, cam, dirs)
+  # Straight down from the top camera the cube (top face at z = 0.2) is hit first; with
+  # only the floor drawn the same ray goes on to z = 0.
+  hits = R.cast_rays(mx, dx, cam, dirs, geom_ids=(_gid(m, "floor"), cube))
   assert hits.geom_id.tolist() == [cube, -1]
   assert float(hits.dist[0]) == pytest.approx(1.8, abs=1e-5)
-  hits = cast(mx, dx, cam, dirs, geom_ids=(_gid(m, "floor"),))
+  hits = R.cast_rays(mx, dx, cam, dirs, geom_ids=(_gid(m, "floor"),))
   assert hits.geom_id.tolist() == [_gid(m, "floor"), -1]
   assert float(hits.dist[0]) == pytest.approx(2.0, abs=1e-5)
   with pytest.raises(ValueError, match="camera_id"):

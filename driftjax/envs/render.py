@@ -363,6 +363,16 @@ def _nearest(
   return best_t, best_g
 
 
+def _rotate(rot, x):
+  """rot @ x over the last axis, rot (..., 3, 3) and x (..., 3) broadcast.
+
+  Written out elementwise: XLA would lower an einsum here to a batched 3x3 matmul (a
+  library call per pixel batch on GPU) instead of fusing it with its neighbours.
+  """
+  return jnp.stack([sum(rot[..., j, k] * x[..., k] for k in range(3)) for j in range(3)],
+                   axis=-1)
+
+
 def camera_rays(
     m: mjx.Model, d: mjx.Data, camera_id: int | jax.Array, height: int, width: int
 ) -> tuple[jax.Array, jax.Array]:
@@ -382,7 +392,7 @@ def camera_rays(
   cam = jnp.stack([x, y, -jnp.ones_like(x)], axis=-1)
   cam = cam / jnp.linalg.norm(cam, axis=-1, keepdims=True)
   rot = d.cam_xmat[camera_id].astype(jnp.float32)
-  dirs = jnp.einsum("hwk,jk->hwj", cam, rot)
+  dirs = _rotate(rot, cam)
   return d.cam_xpos[camera_id].astype(jnp.float32), dirs
 
 
@@ -402,10 +412,10 @@ def _cast(m, d, origin, dirs, groups, rgba):
   gtype = jnp.asarray(np.asarray(m.geom_type, np.int32))[g]
   t = jnp.where(hit, dist, 0.0)
   point = jnp.broadcast_to(origin, dirs.shape) + t[:, None] * dirs
-  local = jnp.einsum("rk,rkj->rj", point - pos, rot)
+  local = _rotate(jnp.swapaxes(rot, -1, -2), point - pos)
   nl = _local_normal(gtype, tuple(local[:, k] for k in range(3)),
                      tuple(size[:, k] for k in range(3)))
-  n = jnp.einsum("rkj,rj->rk", rot, jnp.stack(nl, axis=-1))
+  n = _rotate(rot, jnp.stack(nl, axis=-1))
   n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
   # Face the viewer: a ray that starts inside a geom sees its inside.
   n = jnp.where(jnp.sum(n * dirs, axis=-1, keepdims=True) > 0, -n, n)
@@ -434,12 +444,18 @@ def cast_rays(
   Returns:
     RayHits with leading shape (R,).
   """
-  groups = _geom_groups_by_type(m, _tuple(geom_groups), _tuple(geom_ids))
+  _geom_groups_by_type(m, _tuple(geom_groups), _tuple(geom_ids))  # bad ids raise here
   origin = jnp.asarray(origin, jnp.float32)
   dirs = jnp.asarray(dirs, jnp.float32)
   if origin.shape[-1:] != (3,) or dirs.ndim != 2 or dirs.shape[-1] != 3:
     raise ValueError(f"cast_rays: want origin (3,) or (R, 3) and dirs (R, 3), got "
                      f"{origin.shape} and {dirs.shape}")
+  return _cast_rays(m, d, origin, dirs, _tuple(geom_groups), _tuple(geom_ids))
+
+
+@functools.partial(jax.jit, static_argnames=("geom_groups", "geom_ids"))
+def _cast_rays(m, d, origin, dirs, geom_groups, geom_ids):
+  groups = _geom_groups_by_type(m, geom_groups, geom_ids)
   hits, *_ = _cast(m, d, origin, dirs, groups, _effective_rgba(m))
   return hits
 
