@@ -271,14 +271,13 @@ class Suite:
     aa = geo.mat_to_axis_angle(d.site_xmat[self.site_id].reshape(3, 3))
     return jnp.concatenate([pos, aa, d.qpos[7:9]]).astype(jnp.float32)
 
-  def render_camera(self, state: TabletopState, camera: str) -> jax.Array:
-    """(H, W, 3) uint8 image of camera "agentview" or "wrist" (driftjax.envs.render)."""
-    try:
-      from driftjax.envs import render as rd
-    except ImportError as e:  # the renderer is a separate module; physics works without it
-      raise RuntimeError("driftjax.envs.render is not available; use observe(..., images=False)") from e
+  def render_cameras(self, state: TabletopState) -> jax.Array:
+    """(2, H, W, 3) uint8 images of the "agentview" and "wrist" cameras (driftjax.envs.render)."""
+    from driftjax.envs import render as rd  # the renderer is optional for physics-only use
+
     h, w = self.image_size
-    return rd.render(self.mjx_model, state.data, self.camera_ids[camera], h, w)
+    ids = (self.camera_ids["agentview"], self.camera_ids["wrist"])
+    return rd.render_cameras(self.mjx_model, state.data, ids, h, w)
 
   def observe(self, state: TabletopState, images: bool = True) -> dict[str, jax.Array]:
     """Observation dict: "image" / "wrist_image" (H, W, 3) uint8 and "state" (8,) float32.
@@ -287,8 +286,8 @@ class Suite:
     """
     obs = {"state": self.eef_state(state)}
     if images:
-      obs["image"] = self.render_camera(state, "agentview")
-      obs["wrist_image"] = self.render_camera(state, "wrist")
+      imgs = self.render_cameras(state)
+      obs["image"], obs["wrist_image"] = imgs[0], imgs[1]
     return obs
 
   # ------------------------------------------------------------------------- success
