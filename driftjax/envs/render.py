@@ -529,7 +529,7 @@ def _shade(m, d, hits, point, local, gtype, dirs, groups, rgba, style: RenderSty
   g = jnp.maximum(hits.geom_id, 0)
   light = np.asarray(style.light_dir, np.float32)
   light = light / np.linalg.norm(light)
-  lambert = jnp.maximum(hits.normal @ jnp.asarray(light), 0.0)
+  lambert = jnp.maximum(sum(hits.normal[:, k] * float(light[k]) for k in range(3)), 0.0)
   if style.shadows:
     # Primitives are convex, so a shadow ray can skip the surface it leaves from: no
     # self-shadowing acne and no epsilon offset to tune.
