@@ -150,9 +150,9 @@ def observation_from_request(
     short name by dropping one leading ``observation/images/``, ``observation.images.``,
     ``observation/``, ``observation.``, ``images/`` or ``images.``; each checkpoint camera
     (reduced the same way) takes the image whose short name equals its own, and the state
-    is the value whose short name is ``state``. Each camera and the state must match
-    exactly one key; ``prompt`` is read as is (or `default_prompt` when absent); other keys
-    are ignored.
+    is the value whose short name is ``state`` and the instruction the one whose short name
+    is ``prompt`` (`default_prompt` when there is none). Each camera, the state and the
+    prompt must match exactly one key; other keys are ignored.
 
     Args:
       request: the decoded message (must be a map).
@@ -195,11 +195,14 @@ def observation_from_request(
         except BadRequest as err:
             problems.append(str(err))
     prompt = None
-    if PROMPT_KEY in flat:
+    key, matches = _find(flat, PROMPT_KEY)
+    if key is not None:
         try:
-            prompt = _check_prompt(flat[PROMPT_KEY])
+            prompt = _check_prompt(flat[key])
         except BadRequest as err:
             problems.append(str(err))
+    elif matches:
+        problems.append(f"{PROMPT_KEY!r}: several keys match ({matches})")
     elif default_prompt is not None:
         prompt = default_prompt
     else:
@@ -270,7 +273,7 @@ class PolicyServer:
         }
 
     def infer(self, images, state, prompt, key) -> np.ndarray:
-        """(H, action_dim) float32 actions in the dataset's units."""
+        """(H, action_dim) float32 actions in the dataset's units (preprocess, model, unnormalize)."""
         return self.policy.infer(images, state, prompt, key, num_steps=self.num_steps)
 
     def warmup(self) -> float:

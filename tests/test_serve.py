@@ -11,18 +11,22 @@ import re
 import subprocess
 import sys
 import threading
+import types
 
 import numpy as np
 import pytest
 
 from driftjax import msgpack_numpy
 from driftjax.data.synthetic import write_synthetic_dataset
-from driftjax.serve import BadRequest, observation_from_request, short_name
+from driftjax.serve import BadRequest, PolicyServer, observation_from_request, short_name
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 INSTALL = "python3 -m pip install --no-deps openpi-client==0.1.2"
 SERVER_START_S = 150  # load + compile of the tiny policy on a loaded 2-core machine
 SERVER_LIFETIME_S = 300  # watchdog: a hung server cannot hang the suite
+
+# openpi-client 0.1.2 opens its connection without a context manager (websockets >= 14 warns).
+pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning")
 
 try:
     from openpi_client import msgpack_numpy as openpi_msgpack
@@ -133,6 +137,46 @@ def test_malformed_requests_raise_bad_request(change, match):
         observation_from_request(request, cameras=("image", "wrist_image"), state_dim=8)
 
 
+class _FakePolicy:
+    """The `LoadedPolicy` surface the server uses; `infer` misbehaves on request."""
+
+    method, action_dim, state_dim, step = "flow", 7, 8, 5
+    model_config = types.SimpleNamespace(action_horizon=4, image_size=16)
+
+    def __init__(self):
+        self.mode, self.calls = "ok", []
+
+    def default_num_steps(self):
+        return 10
+
+    def infer(self, images, state, prompt, key, *, num_steps=None):
+        self.calls.append((len(images), prompt, num_steps))
+        if self.mode == "raise":
+            raise RuntimeError("device fell over")
+        value = np.nan if self.mode == "nan" else 0.5
+        return np.full((4, 7), value, np.float32)
+
+
+def test_policy_server_replies_and_survives_internal_errors():
+    policy = _FakePolicy()
+    server = PolicyServer(policy, ["image", "wrist_image"], num_steps=3, seed=0, default_prompt="default")
+    assert server.metadata()["num_steps"] == 3 and server.metadata()["cameras"] == ["image", "wrist_image"]
+    conn = server.open_connection()
+    frame = msgpack_numpy.packb({"image": _img(0), "wrist_image": _img(1), "state": np.zeros(8)})
+    for mode, expected in (("raise", "device fell over"), ("nan", "non-finite actions")):
+        policy.mode = mode
+        reply = msgpack_numpy.unpackb(server.handle(frame, conn))
+        assert reply["error_type"] == "internal" and expected in reply["error"], reply
+    policy.mode = "ok"
+    reply = msgpack_numpy.unpackb(server.handle(frame, conn))
+    assert reply["actions"].shape == (4, 7) and np.all(reply["actions"] == 0.5)
+    assert reply["server_timing"]["prev_total_ms"] >= 0
+    assert policy.calls[-1] == (2, "default", 3)
+    bad = msgpack_numpy.unpackb(server.handle(msgpack_numpy.packb({"image": _img(0)}), conn))
+    assert bad["error_type"] == "bad_request" and "wrist_image" in bad["error"] and "state" in bad["error"]
+    assert len(policy.calls) == 3 and conn.requests == 4  # the bad request never reached the model
+
+
 # ---------------------------------------------------------------------------------------
 # End to end: a trained checkpoint behind `python -m driftjax.serve`.
 
@@ -171,6 +215,7 @@ def server(run_dir, tmp_path_factory):
             pytest.fail(f"server did not start within {SERVER_START_S}s:\n{log.read_text()[-3000:]}")
         match = re.search(r"serving on ws://127\.0\.0\.1:(\d+)", line)
         assert match, f"unexpected first line {line!r}:\n{log.read_text()[-3000:]}"
+        assert "warm-up inference" in log.read_text(), "the port opened before the warm-up ran"
         yield int(match.group(1)), proc, log
     finally:
         watchdog.cancel()
@@ -261,4 +306,4 @@ def test_openpi_client_end_to_end(server, run_dir):
     assert not np.allclose(again["actions"], actions), "the same key was reused"
     assert proc.poll() is None, "server exited"
     text = log.read_text()
-    assert "warm-up inference" in text and "conn 2: open" in text and "bad request" in text
+    assert "conn 1: open" in text and "conn 2: open" in text and "bad request" in text
