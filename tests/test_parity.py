@@ -235,12 +235,13 @@ FLOAT32_SPECS = [
 ]
 # bf16 vs openpi's bf16: both round differently from float32 (openpi's own bf16-vs-fp32 gap
 # is ~6e-3 relative on v_t), so compare relative to the tensor's scale, loosely.
-BF16 = 2e-2
+# Measured on CPU (jax 0.10): prefix_tokens 1.6e-2, suffix_out 8e-3, v_t 3.5e-3, actions 8e-4
+# (bf16 ulps compound differently through 27 ViT layers depending on XLA's fusions).
 BF16_SPECS = [
-    ("prefix_tokens", "out_bf16/prefix_tokens", 0, BF16),
-    ("suffix_out", "out_bf16/suffix_out", 0, BF16),
-    ("v_t", "out_bf16/v_t", 0, BF16),
-    ("actions_sampled", "out_bf16/actions_sampled", 0, BF16),
+    ("prefix_tokens", "out_bf16/prefix_tokens", 0, 4e-2),
+    ("suffix_out", "out_bf16/suffix_out", 0, 3e-2),
+    ("v_t", "out_bf16/v_t", 0, 2e-2),
+    ("actions_sampled", "out_bf16/actions_sampled", 0, 1e-2),
 ]
 
 

@@ -52,6 +52,9 @@ class ModelConfig:
     # Compute.
     dtype: str = "float32"
     remat: bool = True  # rematerialize each decoder / ViT layer in the backward pass
+    # Layers always run through lax.scan (one compiled layer however deep the model);
+    # unrolling the scan helps only very shallow CPU models, whose while-loops compile slowly.
+    unroll_layers: bool = False
     # Drift head: actions = noise - F(noise, t=1) ("residual", the exact 1-step Euler map of
     # the flow parameterization) or actions = F(noise, t=1) ("direct").
     drift_parameterization: str = "residual"
@@ -114,6 +117,7 @@ _PRESETS = {
         action_horizon=10,
         max_token_len=16,
         remat=False,
+        unroll_layers=True,
     ),
     # Tens of millions of parameters: GPU experiments from scratch.
     "small": ModelConfig(

@@ -43,7 +43,7 @@ def _widths(cfg: ModelConfig):
     return (cfg.width, cfg.expert_width), (cfg.mlp_dim, cfg.expert_mlp_dim)
 
 
-def init_expert_layers(key, cfg: ModelConfig, i: int) -> dict:
+def init_expert_layers(cfg: ModelConfig, i: int) -> dict:
     """Weights of expert ``i`` (0: backbone, 1: action expert), split by top-level subtree.
 
     Returns {"attn": {...}, "mlp_i": {...}, "pre_attention_norm_i": ..., "pre_ffw_norm_i": ...}
@@ -52,19 +52,18 @@ def init_expert_layers(key, cfg: ModelConfig, i: int) -> dict:
     (w0, w1), (f0, f1) = _widths(cfg)
     d, f = (w0, f0) if i == 0 else (w1, f1)
     depth, n, kh, h = cfg.depth, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
-    k = L.split_keys(key, ["q", "kv", "o", "gate", "lin", "n1", "n2"])
     attn = {
-        _n("q_einsum", i): {"w": L.lecun_normal(k["q"], (depth, n, d, h), in_axis=-2, out_axis=-1, batch_axis=(0, 1))},
+        _n("q_einsum", i): {"w": L.lecun_normal((depth, n, d, h), in_axis=-2, out_axis=-1, batch_axis=(0, 1))},
         _n("kv_einsum", i): {
-            "w": L.lecun_normal(k["kv"], (depth, 2, kh, d, h), in_axis=-2, out_axis=-1, batch_axis=(0, 1, 2))
+            "w": L.lecun_normal((depth, 2, kh, d, h), in_axis=-2, out_axis=-1, batch_axis=(0, 1, 2))
         },
         _n("attn_vec_einsum", i): {
-            "w": L.lecun_normal(k["o"], (depth, n, h, d), in_axis=(1, 2), out_axis=-1, batch_axis=(0,))
+            "w": L.lecun_normal((depth, n, h, d), in_axis=(1, 2), out_axis=-1, batch_axis=(0,))
         },
     }
     mlp = {
-        "gating_einsum": L.lecun_normal(k["gate"], (depth, 2, d, f), in_axis=-2, out_axis=-1, batch_axis=(0, 1)),
-        "linear": L.lecun_normal(k["lin"], (depth, f, d), in_axis=-2, out_axis=-1, batch_axis=(0,)),
+        "gating_einsum": L.lecun_normal((depth, 2, d, f), in_axis=-2, out_axis=-1, batch_axis=(0, 1)),
+        "linear": L.lecun_normal((depth, f, d), in_axis=-2, out_axis=-1, batch_axis=(0,)),
     }
     out = {"attn": attn, _n("mlp", i): mlp}
     for name in ("pre_attention_norm", "pre_ffw_norm"):
@@ -89,20 +88,19 @@ def _init_norm(cfg: ModelConfig, i: int, layers: Optional[int] = None) -> dict:
     }
 
 
-def init_backbone_llm(key, cfg: ModelConfig) -> dict:
+def init_backbone_llm(cfg: ModelConfig) -> dict:
     """Backbone leaves of ``PaliGemma/llm`` (embedder, expert-0 layers, final_norm)."""
-    k = L.split_keys(key, ["embed", "layers"])
-    lay = init_expert_layers(k["layers"], cfg, 0)
+    lay = init_expert_layers(cfg, 0)
     return {
-        "embedder": {"input_embedding": L.normal(k["embed"], (cfg.vocab_size, cfg.width), 1.0 / cfg.width**0.5)},
+        "embedder": {"input_embedding": L.normal((cfg.vocab_size, cfg.width), 1.0 / cfg.width**0.5)},
         "layers": lay,
         "final_norm": _init_norm(cfg, 0),
     }
 
 
-def init_expert_llm(key, cfg: ModelConfig) -> dict:
+def init_expert_llm(cfg: ModelConfig) -> dict:
     """Action-expert leaves of ``PaliGemma/llm`` (``*_1`` layers and ``final_norm_1``)."""
-    lay = init_expert_layers(key, cfg, 1)
+    lay = init_expert_layers(cfg, 1)
     return {"layers": lay, "final_norm_1": _init_norm(cfg, 1)}
 
 
@@ -261,7 +259,7 @@ def forward(
         xs, kv = block(lp, xs, cache_kv)
         return xs, kv
 
-    xs, kv = jax.lax.scan(step, xs, (layers, kv_cache))
+    xs, kv = jax.lax.scan(step, xs, (layers, kv_cache), unroll=cfg.unroll_layers)
     outs = []
     for i, x in enumerate(xs):
         if x is None:

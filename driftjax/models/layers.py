@@ -8,6 +8,7 @@ Flax's ``dtype=`` argument does, so fp32 master weights drive bf16 matmuls.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -110,49 +111,92 @@ def posemb_sincos(t: jax.Array, dim: int, min_period: float = 4e-3, max_period: 
 
 
 # ---------------------------------------------------------------------------------------------
-# Initializers. Each returns a float32 array; all work under jax.eval_shape.
+# Initializers.
+#
+# Init functions build a tree whose random leaves are `Lazy` placeholders; `materialize`
+# fills them all from a handful of bulk draws (one normal and one uniform stream, in bins of
+# at most 2**30 values). One draw per leaf would give XLA a separate random-number kernel per
+# leaf, which on CPU costs seconds of compile time each; bulk draws compile once.
 
 
-def lecun_normal(key, shape, in_axis=-2, out_axis=-1, batch_axis=()):
-    return jax.nn.initializers.variance_scaling(
-        1.0, "fan_in", "truncated_normal", in_axis=in_axis, out_axis=out_axis, batch_axis=batch_axis
-    )(key, shape, jnp.float32)
+class Lazy(NamedTuple):
+    """A random leaf to fill: ``normal`` (std ``scale``) or ``uniform`` in [-scale, scale)."""
+
+    kind: str
+    shape: tuple
+    scale: float
 
 
-def xavier_uniform(key, shape, in_axis=-2, out_axis=-1, batch_axis=()):
-    return jax.nn.initializers.variance_scaling(
-        1.0, "fan_avg", "uniform", in_axis=in_axis, out_axis=out_axis, batch_axis=batch_axis
-    )(key, shape, jnp.float32)
+def _fans(shape, in_axis, out_axis, batch_axis):
+    nd = len(shape)
+    norm = lambda a: tuple(i % nd for i in ((a,) if isinstance(a, int) else a))  # noqa: E731
+    ins, outs, bats = norm(in_axis), norm(out_axis), norm(batch_axis)
+    receptive = math.prod(d for i, d in enumerate(shape) if i not in ins + outs + bats)
+    fan_in = math.prod(shape[i] for i in ins) * receptive
+    fan_out = math.prod(shape[i] for i in outs) * receptive
+    return fan_in, fan_out
 
 
-def normal(key, shape, std):
-    return std * jax.random.normal(key, shape, jnp.float32)
+def lecun_normal(shape, in_axis=-2, out_axis=-1, batch_axis=()) -> Lazy:
+    fan_in, _ = _fans(shape, in_axis, out_axis, batch_axis)
+    return Lazy("normal", tuple(shape), 1.0 / math.sqrt(fan_in))
 
 
-def dense_params(key, d_in: int, d_out: int, *, layers: int | None = None, zero: bool = False, bias: bool = True):
+def xavier_uniform(shape, in_axis=-2, out_axis=-1, batch_axis=()) -> Lazy:
+    fan_in, fan_out = _fans(shape, in_axis, out_axis, batch_axis)
+    return Lazy("uniform", tuple(shape), math.sqrt(6.0 / (fan_in + fan_out)))
+
+
+def normal(shape, std) -> Lazy:
+    return Lazy("normal", tuple(shape), float(std))
+
+
+def dense_params(d_in: int, d_out: int, *, layers: int | None = None, zero: bool = False, bias: bool = True):
     """A Dense layer (optionally stacked over ``layers``): lecun-normal kernel, zero bias."""
     lead = () if layers is None else (layers,)
     if zero:
         kernel = jnp.zeros((*lead, d_in, d_out), jnp.float32)
     else:
-        kernel = lecun_normal(key, (*lead, d_in, d_out), batch_axis=tuple(range(len(lead))))
+        kernel = lecun_normal((*lead, d_in, d_out), batch_axis=tuple(range(len(lead))))
     p = {"kernel": kernel}
     if bias:
         p["bias"] = jnp.zeros((*lead, d_out), jnp.float32)
     return p
 
 
-def split_keys(key, names):
-    """A dict of independent keys, one per name (stable under adding other names)."""
-    return {n: jax.random.fold_in(key, _stable_hash(n)) for n in names}
+_BIN = 2**30
 
 
-def _stable_hash(name: str) -> int:
-    h = 0
-    for ch in name.encode():
-        h = (h * 131 + ch) % 2_147_483_647
-    return h
-
-
-def sqrt_int(n: int) -> float:
-    return math.sqrt(n)
+def materialize(tree, key: jax.Array):
+    """Replaces every Lazy leaf with float32 values drawn from ``key`` (deterministic)."""
+    is_lazy = lambda x: isinstance(x, Lazy)  # noqa: E731
+    leaves, treedef = jax.tree_util.tree_flatten(tree, is_leaf=is_lazy)
+    out = list(leaves)
+    for kind_id, kind in enumerate(("normal", "uniform")):
+        idx = [i for i, leaf in enumerate(leaves) if is_lazy(leaf) and leaf.kind == kind]
+        bins, cur, size = [], [], 0
+        for i in idx:
+            n = math.prod(leaves[i].shape)
+            if cur and size + n > _BIN:
+                bins.append(cur)
+                cur, size = [], 0
+            cur.append(i)
+            size += n
+        if cur:
+            bins.append(cur)
+        for b, members in enumerate(bins):
+            total = sum(math.prod(leaves[i].shape) for i in members)
+            k = jax.random.fold_in(jax.random.fold_in(key, kind_id), b)
+            if kind == "normal":
+                buf = jax.random.normal(k, (total,), jnp.float32)
+            else:
+                buf = jax.random.uniform(k, (total,), jnp.float32, minval=-1.0, maxval=1.0)
+            off = 0
+            for i in members:
+                n = math.prod(leaves[i].shape)
+                out[i] = buf[off : off + n].reshape(leaves[i].shape) * jnp.float32(leaves[i].scale)
+                off += n
+    bad = [leaf for leaf in leaves if is_lazy(leaf) and leaf.kind not in ("normal", "uniform")]
+    if bad:
+        raise ValueError(f"unknown Lazy kinds {[b.kind for b in bad]}")
+    return jax.tree_util.tree_unflatten(treedef, out)

@@ -98,27 +98,30 @@ def check_observation(config: ModelConfig, obs: Observation):
 # Parameters.
 
 
-def _init_time_mlp(key, width: int, *, zero_out: bool) -> tuple[dict, dict]:
-    k1, k2 = jax.random.split(key)
-    return L.dense_params(k1, width, width), L.dense_params(k2, width, width, zero=zero_out)
+def _init_time_mlp(width: int, *, zero_out: bool) -> tuple[dict, dict]:
+    return L.dense_params(width, width), L.dense_params(width, width, zero=zero_out)
 
 
+def _lazy_action_expert(config: ModelConfig, method: str) -> dict:
+    w = config.expert_width
+    out = {
+        "PaliGemma": {"llm": gemma.init_expert_llm(config)},
+        "action_in_proj": L.dense_params(config.action_dim, w),
+        "action_out_proj": L.dense_params(w, config.action_dim),
+    }
+    out["time_mlp_in"], out["time_mlp_out"] = _init_time_mlp(w, zero_out=False)
+    if method in EXTRA_TIME_MLP:
+        name = EXTRA_TIME_MLP[method]
+        out[f"{name}_in"], out[f"{name}_out"] = _init_time_mlp(w, zero_out=True)
+    return out
+
+
+@functools.partial(jax.jit, static_argnums=(0,), static_argnames=("method",))
 def init_action_expert(config: ModelConfig, key: jax.Array, *, method: str) -> dict:
     """Fresh action-expert leaves: ``PaliGemma/llm`` ``*_1`` weights, action in/out
     projections, the time MLP and the method's extra MLP. Same layout as ``init_params``."""
     _check_method(method)
-    w = config.expert_width
-    k = L.split_keys(key, ["llm", "in", "out", "time", "extra"])
-    out = {
-        "PaliGemma": {"llm": gemma.init_expert_llm(k["llm"], config)},
-        "action_in_proj": L.dense_params(k["in"], config.action_dim, w),
-        "action_out_proj": L.dense_params(k["out"], w, config.action_dim),
-    }
-    out["time_mlp_in"], out["time_mlp_out"] = _init_time_mlp(k["time"], w, zero_out=False)
-    if method in EXTRA_TIME_MLP:
-        name = EXTRA_TIME_MLP[method]
-        out[f"{name}_in"], out[f"{name}_out"] = _init_time_mlp(k["extra"], w, zero_out=True)
-    return out
+    return L.materialize(_lazy_action_expert(config, method), key)
 
 
 def _merge(backbone: dict, expert: dict) -> dict:
@@ -129,17 +132,19 @@ def _merge(backbone: dict, expert: dict) -> dict:
     return out
 
 
+@functools.partial(jax.jit, static_argnums=(0,), static_argnames=("method",))
 def init_params(config: ModelConfig, key: jax.Array, *, method: str) -> dict:
     """Fresh float32 parameters in openpi's tree layout (see docs/model.md).
 
-    Works under ``jax.eval_shape`` (no allocation). ``method`` selects the head's extra
+    Jitted (one compiled program instead of hundreds of eager ops) and works under
+    ``jax.eval_shape`` (no allocation). ``method`` selects the head's extra
     leaves: drift and flow share one tree; meanflow adds ``interval_mlp_{in,out}``,
     snapflow ``target_time_mlp_{in,out}``.
     """
     _check_method(method)
-    k = L.split_keys(key, ["img", "llm", "expert"])
-    backbone = {"PaliGemma": {"img": siglip.init_siglip(k["img"], config), "llm": gemma.init_backbone_llm(k["llm"], config)}}
-    return _merge(backbone, init_action_expert(config, k["expert"], method=method))
+    k_backbone, k_expert = jax.random.split(key)
+    backbone = {"PaliGemma": {"img": siglip.init_siglip(config), "llm": gemma.init_backbone_llm(config)}}
+    return _merge(L.materialize(backbone, k_backbone), L.materialize(_lazy_action_expert(config, method), k_expert))
 
 
 def _key_str(k) -> str:
@@ -208,7 +213,9 @@ def convert_params(params: dict, config: ModelConfig, key: jax.Array, *, method:
         if f"{name}_in" in params:
             out[f"{name}_in"], out[f"{name}_out"] = params[f"{name}_in"], params[f"{name}_out"]
         else:
-            out[f"{name}_in"], out[f"{name}_out"] = _init_time_mlp(key, config.expert_width, zero_out=True)
+            lazy = dict(zip(("in", "out"), _init_time_mlp(config.expert_width, zero_out=True)))
+            fresh = L.materialize(lazy, key)
+            out[f"{name}_in"], out[f"{name}_out"] = fresh["in"], fresh["out"]
     return out
 
 

@@ -26,53 +26,52 @@ from driftjax.models import layers as L
 from driftjax.models.config import ModelConfig
 
 
-def init_siglip(key: jax.Array, cfg: ModelConfig) -> dict:
-    """Fresh ViT parameters (float32) in openpi's layout."""
+def init_siglip(cfg: ModelConfig) -> dict:
+    """Fresh ViT parameters in openpi's layout (random leaves as ``layers.Lazy``)."""
     wv, fv, nv, depth, p = cfg.vit_width, cfg.vit_mlp_dim, cfg.vit_num_heads, cfg.vit_depth, cfg.patch_size
     hv = wv // nv
-    k = L.split_keys(key, ["embedding", "pos", "q", "k", "v", "out", "mlp0", "mlp1", "head"])
     ones = lambda *s: jnp.ones(s, jnp.float32)  # noqa: E731
     zeros = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731
-    qkv = lambda kk: {  # noqa: E731
-        "kernel": L.xavier_uniform(kk, (depth, wv, nv, hv), in_axis=1, out_axis=(2, 3), batch_axis=(0,)),
+    qkv = lambda: {  # noqa: E731
+        "kernel": L.xavier_uniform((depth, wv, nv, hv), in_axis=1, out_axis=(2, 3), batch_axis=(0,)),
         "bias": zeros(depth, nv, hv),
     }
     block = {
         "LayerNorm_0": {"scale": ones(depth, wv), "bias": zeros(depth, wv)},
         "LayerNorm_1": {"scale": ones(depth, wv), "bias": zeros(depth, wv)},
         "MultiHeadDotProductAttention_0": {
-            "query": qkv(k["q"]),
-            "key": qkv(k["k"]),
-            "value": qkv(k["v"]),
+            "query": qkv(),
+            "key": qkv(),
+            "value": qkv(),
             "out": {
-                "kernel": L.xavier_uniform(k["out"], (depth, nv, hv, wv), in_axis=(1, 2), out_axis=3, batch_axis=(0,)),
+                "kernel": L.xavier_uniform((depth, nv, hv, wv), in_axis=(1, 2), out_axis=3, batch_axis=(0,)),
                 "bias": zeros(depth, wv),
             },
         },
         "MlpBlock_0": {
             "Dense_0": {
-                "kernel": L.xavier_uniform(k["mlp0"], (depth, wv, fv), batch_axis=(0,)),
-                "bias": L.normal(jax.random.fold_in(k["mlp0"], 1), (depth, fv), 1e-6),
+                "kernel": L.xavier_uniform((depth, wv, fv), batch_axis=(0,)),
+                "bias": L.normal((depth, fv), 1e-6),
             },
             "Dense_1": {
-                "kernel": L.xavier_uniform(k["mlp1"], (depth, fv, wv), batch_axis=(0,)),
-                "bias": L.normal(jax.random.fold_in(k["mlp1"], 1), (depth, wv), 1e-6),
+                "kernel": L.xavier_uniform((depth, fv, wv), batch_axis=(0,)),
+                "bias": L.normal((depth, wv), 1e-6),
             },
         },
     }
     return {
         "embedding": {
-            "kernel": L.lecun_normal(k["embedding"], (p, p, 3, wv), in_axis=(0, 1, 2), out_axis=3),
+            "kernel": L.lecun_normal((p, p, 3, wv), in_axis=(0, 1, 2), out_axis=3),
             "bias": zeros(wv),
         },
-        "pos_embedding": L.normal(k["pos"], (1, cfg.tokens_per_image, wv), 1.0 / wv**0.5),
+        "pos_embedding": L.normal((1, cfg.tokens_per_image, wv), 1.0 / wv**0.5),
         "Transformer": {
             "encoderblock": block,
             "encoder_norm": {"scale": ones(wv), "bias": zeros(wv)},
         },
         # openpi zero-initialises the head (it always loads PaliGemma). Training from scratch
         # needs a non-zero head, or no gradient reaches the ViT at step 0.
-        "head": L.dense_params(k["head"], wv, cfg.width),
+        "head": L.dense_params(wv, cfg.width),
     }
 
 
@@ -112,14 +111,13 @@ def encode_images(p: dict, cfg: ModelConfig, images: jax.Array, *, return_aux: b
         raise ValueError(f"images must be (N, {cfg.image_size}, {cfg.image_size}, 3), got {images.shape}")
     images = images.astype(jnp.float32)
     patch = cfg.patch_size
-    stem = jax.lax.conv_general_dilated(
-        images,
-        p["embedding"]["kernel"],
-        window_strides=(patch, patch),
-        padding="VALID",
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        precision=None,
-    ) + p["embedding"]["bias"]
+    # Non-overlapping patch embedding as one matmul (the HWIO conv kernel flattened over
+    # (row, col, channel)): identical to a stride-p VALID conv, and much cheaper to compile.
+    n, side = images.shape[0], cfg.image_size // patch
+    patches = images.reshape(n, side, patch, side, patch, 3).transpose(0, 1, 3, 2, 4, 5)
+    patches = patches.reshape(n, side, side, patch * patch * 3)
+    kernel = p["embedding"]["kernel"].reshape(patch * patch * 3, -1)
+    stem = jnp.dot(patches, kernel, precision=jax.lax.Precision.HIGHEST) + p["embedding"]["bias"]
     n, h, w, c = stem.shape
     x = stem.reshape(n, h * w, c) + p["pos_embedding"]
     x = x.astype(dtype)
@@ -131,7 +129,7 @@ def encode_images(p: dict, cfg: ModelConfig, images: jax.Array, *, return_aux: b
     def step(x, bp):
         return block(bp, x), None
 
-    x, _ = jax.lax.scan(step, x, p["Transformer"]["encoderblock"])
+    x, _ = jax.lax.scan(step, x, p["Transformer"]["encoderblock"], unroll=cfg.unroll_layers)
     encoded = L.layer_norm(p["Transformer"]["encoder_norm"], x, dtype)
     tokens = L.dense(p["head"], encoded, dtype)
     if not return_aux:
