@@ -4,8 +4,8 @@ The scene is a tabletop of 12 primitive geoms (floor plane, table, cubes, sphere
 an ellipsoid, a cylinder) seen by one camera, with a different object layout in every
 environment of the batch. One "image" is one camera's RGB frame of one environment.
 
-  python benchmarks/render_throughput.py --mode cpu --out /tmp/render_bench   # quick, ~2 min
-  python benchmarks/render_throughput.py --mode gpu --out $OUT/render         # one GPU
+  python benchmarks/render_throughput.py --mode cpu --out /tmp/render_bench   # ~5 min, 2 cores
+  python benchmarks/render_throughput.py --mode gpu --compare-mjx-ray --out $OUT/render
 
 With --compare-mjx-ray it also times depth images from `mjx.ray` vmapped over pixels against
 this caster's depth (`cast_camera`), the measurement behind choosing our own ray caster.
@@ -171,7 +171,7 @@ def main():
   p.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
   p.add_argument("--resolutions", type=int, nargs="+", default=(64, 128, 224))
   p.add_argument("--batches", type=int, nargs="+", default=None,
-                 help="default: 1 8 32 on cpu, 64 256 1024 4096 on gpu")
+                 help="default: 1 16 on cpu, 64 256 1024 4096 on gpu")
   p.add_argument("--shadows", choices=("on", "off", "both"), default="both")
   p.add_argument("--max-pixels", type=float, default=None,
                  help="skip batch x height x width above this (default 2e6 cpu, 1.1e8 gpu)")
@@ -183,7 +183,7 @@ def main():
   cpu = args.mode == "cpu"
   if not cpu and jax.default_backend() != "gpu":
     raise SystemExit(f"--mode gpu but JAX's default backend is {jax.default_backend()}")
-  batches = args.batches or ((1, 8, 32) if cpu else (64, 256, 1024, 4096))
+  batches = args.batches or ((1, 16) if cpu else (64, 256, 1024, 4096))
   max_pixels = args.max_pixels or (2e6 if cpu else 1.1e8)
   min_time = args.min_time or (1.0 if cpu else 2.0)
   shadows_opts = {"on": (True,), "off": (False,), "both": (True, False)}[args.shadows]
