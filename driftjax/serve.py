@@ -358,9 +358,31 @@ def make_websocket_server(policy_server: PolicyServer, host: str, port: int):
     return serve(handler, host, port, compression=None, max_size=MAX_MESSAGE_BYTES)
 
 
+def check_port_free(host: str, port: int) -> None:
+    """Fails fast (before minutes of loading and compiling) when the port cannot be bound.
+
+    The port itself is bound only after the warm-up: a socket listening during the warm-up
+    would let clients connect and then hang instead of being refused.
+    """
+    import socket  # noqa: PLC0415
+
+    if port == 0:
+        return
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the real server does
+        try:
+            sock.bind((host, port))
+        except OSError as err:
+            raise SystemExit(f"error: cannot listen on {host}:{port}: {err}") from err
+
+
 def run_server(policy_server: PolicyServer, host: str, port: int) -> None:
     """Serves until SIGINT/SIGTERM; prints ``serving on ws://HOST:PORT`` once listening."""
-    server = make_websocket_server(policy_server, host, port)
+    try:
+        server = make_websocket_server(policy_server, host, port)
+    except OSError as err:  # port taken, bad interface, no permission
+        raise SystemExit(f"error: cannot listen on {host}:{port}: {err}") from err
     bound_host, bound_port = server.socket.getsockname()[:2]
 
     # shutdown() blocks until every connection is closed, so it cannot run inside the signal
@@ -409,9 +431,12 @@ def _parse_args(argv):
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parse_args(argv)
+    if args.num_steps is not None and args.num_steps < 1:
+        raise SystemExit(f"error: --num-steps must be >= 1, got {args.num_steps}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     for chatty in ("absl", "jax", "websockets"):  # orbax logs every restore step; we log connections
         logging.getLogger(chatty).setLevel(logging.WARNING)
+    check_port_free(args.host, args.port)
     from driftjax import checkpoint as ckpt_lib  # noqa: PLC0415 (jax loads here, after arg errors)
     from driftjax import runtime  # noqa: PLC0415
     from driftjax.compile_cache import enable_compilation_cache  # noqa: PLC0415
