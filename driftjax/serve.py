@@ -49,6 +49,7 @@ STATE_NAME = "state"
 PROMPT_KEY = "prompt"
 MAX_IMAGE_SIDE = 4096  # pixels; larger frames are refused rather than resized
 MAX_MESSAGE_BYTES = 64 * 2**20  # websocket frames above this close the connection (code 1009)
+MAX_ERROR_CHARS = 2000  # error strings echo client data (shapes, values): keep them short
 ONE_PASS_METHODS = ("drift",)  # heads for which integration steps mean nothing
 
 
@@ -225,6 +226,10 @@ class _Connection:
     prev_total_ms: float | None = None
 
 
+def _clip(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    return text if len(text) <= limit else text[: limit - 15] + " ... (clipped)"
+
+
 class PolicyServer:
     """Turns request bytes into reply bytes for one loaded policy; never raises.
 
@@ -252,7 +257,8 @@ class PolicyServer:
         self.default_prompt = default_prompt
         self._jax = jax
         self._base_key = jax.random.key(seed)
-        self._lock = threading.Lock()  # one inference at a time; also guards the counters
+        self._lock = threading.Lock()  # one inference at a time; guards the request counter
+        self._connections_lock = threading.Lock()  # connecting never waits for an inference
         self._num_requests = 0
         self._num_connections = 0
 
@@ -288,7 +294,7 @@ class PolicyServer:
         return time.perf_counter() - t0
 
     def open_connection(self) -> _Connection:
-        with self._lock:
+        with self._connections_lock:
             self._num_connections += 1
             return _Connection(self._num_connections)
 
@@ -321,11 +327,13 @@ class PolicyServer:
             reply = msgpack_numpy.packb({"actions": np.asarray(actions, np.float32), "server_timing": timing})
             logger.info("%s: ok, %d bytes in, infer %.1f ms, prompt %r", tag, len(message), infer_ms, prompt[:60])
         except BadRequest as err:
-            logger.warning("%s: bad request: %s", tag, err)
-            reply = msgpack_numpy.packb({"error": f"bad request: {err}", "error_type": "bad_request"})
+            text = _clip(f"bad request: {err}")
+            logger.warning("%s: %s", tag, text)
+            reply = msgpack_numpy.packb({"error": text, "error_type": "bad_request"})
         except Exception as err:  # the server outlives any one request
             logger.exception("%s: internal error", tag)
-            reply = msgpack_numpy.packb({"error": f"internal error: {type(err).__name__}: {err}", "error_type": "internal"})
+            text = _clip(f"internal error: {type(err).__name__}: {err}")
+            reply = msgpack_numpy.packb({"error": text, "error_type": "internal"})
         conn.prev_total_ms = 1e3 * (time.perf_counter() - t0)
         return reply
 
