@@ -86,9 +86,10 @@ def render_all():
   return f
 
 
-def _run(scene, render_all, d):
-  m, mx = scene
-  images, hits = render_all(mx, mjx.put_data(m, d))
+def _run(scene, render_all, d, mx=None):
+  """Images and hits of both cameras for CPU-posed d (optionally with a modified model)."""
+  m, scene_mx = scene
+  images, hits = render_all(scene_mx if mx is None else mx, mjx.put_data(m, d))
   return np.asarray(images), jax.tree.map(np.asarray, hits)
 
 
@@ -170,13 +171,8 @@ def test_out_of_view_and_hidden_geoms_are_absent(scene, render_all):
   assert not _reddish(images).any()
   # Alpha is read from the (traced) model at run time: zeroing it hides the cube too.
   rgba = mx.geom_rgba.at[cube, 3].set(0.0)
-  _, hits = render_all_mx(render_all, mx.replace(geom_rgba=rgba), mjx.put_data(m, _pose(m)))
+  _, hits = _run(scene, render_all, _pose(m), mx=mx.replace(geom_rgba=rgba))
   assert not (hits.geom_id == cube).any()
-
-
-def render_all_mx(render_all, mx, dx):
-  images, hits = render_all(mx, dx)
-  return np.asarray(images), jax.tree.map(np.asarray, hits)
 
 
 def test_colours_follow_rgba_and_material_under_the_light(scene, render_all):

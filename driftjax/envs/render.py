@@ -534,8 +534,7 @@ def _shade(m, d, hits, point, local, gtype, dirs, groups, rgba, style: RenderSty
     # Primitives are convex, so a shadow ray can skip the surface it leaves from: no
     # self-shadowing acne and no epsilon offset to tune.
     blocker, _ = _nearest(m, d, groups, rgba[:, 3] > 0, point, jnp.asarray(light),
-                          exclude=hits.geom_id,
-                          want_id=False)
+                          exclude=hits.geom_id, want_id=False)
     lambert = jnp.where(jnp.isfinite(blocker), 0.0, lambert)
   base = rgba[g, :3]
   if style.checker_size > 0:
