@@ -54,6 +54,7 @@ def expert_init(suite: tt.Suite, key: jax.Array, task_id: jax.Array, state: tt.T
       "phase": jnp.zeros((), jnp.int32),
       "stage": jnp.zeros((), jnp.int32),
       "timer": jnp.zeros((), jnp.int32),
+      "anchor": jnp.zeros((2,), jnp.float32),
       "task_id": jnp.asarray(task_id, jnp.int32),
       "via": via_side.astype(jnp.float32) * 0.09,
       "arc": arc_side.astype(jnp.float32) * u(ks[2], lo=0.05, hi=0.09),
@@ -128,10 +129,12 @@ def expert_act_privileged(suite: tt.Suite, es: dict, priv: dict) -> tuple[jax.Ar
 
   # Lateral unit vectors for the approach and carry detours.
   lat = jnp.array([0.0, 1.0])
-  d_carry = goal_xy - pa[:2]
+  # The carry arc is anchored where the object was grasped (the live object moves with us).
+  anchor = es["anchor"]
+  d_carry = goal_xy - anchor
   perp = jnp.array([-d_carry[1], d_carry[0]]) / (jnp.linalg.norm(d_carry) + 1e-6)
   via_xy = pa[:2] + es["via"][s] * lat
-  arc_xy = 0.5 * (pa[:2] + goal_xy) + es["arc"][s] * perp
+  arc_xy = 0.5 * (anchor + goal_xy) + es["arc"][s] * perp
 
   # Push geometry: stand behind the object on the far side from the region centre.
   push_dir = (pb[:2] - pa[:2]) / (jnp.linalg.norm(pb[:2] - pa[:2]) + 1e-6)
@@ -150,6 +153,10 @@ def expert_act_privileged(suite: tt.Suite, es: dict, priv: dict) -> tuple[jax.Ar
     return jnp.concatenate([xy, jnp.asarray(z, f32)[None]])
 
   eef_xy = eef[:2]
+  # While holding, aim the object (not the tool centre point) at the goal: correct by where
+  # the object sits in the hand.
+  in_hand = jnp.where(held, pa[:2] - eef_xy, 0.0)
+  place_xy = goal_xy - jnp.clip(in_hand, -0.03, 0.03)
   targets = jnp.stack([
       pt(via_xy, hover_z),            # VIA
       pt(pa[:2], hover_z),            # ABOVE
@@ -157,8 +164,8 @@ def expert_act_privileged(suite: tt.Suite, es: dict, priv: dict) -> tuple[jax.Ar
       pt(pa[:2], z_grasp),            # CLOSE
       pt(eef_xy, carry_z),            # LIFT
       pt(arc_xy, carry_z),            # CARRY_VIA
-      pt(goal_xy, carry_z),           # CARRY
-      pt(goal_xy, z_place),           # LOWER
+      pt(place_xy, carry_z),          # CARRY
+      pt(place_xy, z_place),          # LOWER
       pt(eef_xy, z_place),            # RELEASE
       pt(eef_xy, z_place + 0.08),     # RETREAT
       eef,                            # DONE
@@ -218,6 +225,14 @@ def expert_act_privileged(suite: tt.Suite, es: dict, priv: dict) -> tuple[jax.Ar
   retry_push = (phase == PUSH_BACK) & leave[phase] & ~in_region
   new_phase = jnp.where(retry_push, PUSH_PRE, new_phase)
   new_stage = jnp.where(retry_push, es["stage"], new_stage)
+  # Once idle, check the task's predicates; if one no longer holds (a stack toppled, an object
+  # was bumped), redo that stage.
+  preds = suite.predicates_from_pos(pos, es["task_id"])
+  failed = jnp.argmin(preds)  # first False (0 if all true, masked below)
+  redo = (phase == DONE) & (t >= 8) & ~jnp.all(preds)
+  redo_kind = jnp.asarray(suite.goals)[es["task_id"], failed, 0]
+  new_stage = jnp.where(redo, failed, new_stage)
+  new_phase = jnp.where(redo, jnp.where(redo_kind == tk.PUSH, PUSH_PRE, VIA), new_phase)
   new_timer = jnp.where(new_phase == phase, t + 1, 0)
 
   # Action: proportional control saturating at the 5 cm / 0.5 rad per-step limits.
@@ -228,7 +243,8 @@ def expert_act_privileged(suite: tt.Suite, es: dict, priv: dict) -> tuple[jax.Ar
   drot = jnp.clip(geo.rotation_error(r_des, rot) / tt.ROT_SCALE, -1.0, 1.0)
   action = jnp.concatenate([dpos, drot, grips[phase][None]])
   action = jnp.where(phase == DONE, jnp.concatenate([jnp.zeros(6), jnp.array([-1.0])]), action)
-  new_es = dict(es, phase=new_phase, stage=new_stage, timer=new_timer)
+  anchor = jnp.where(phase == CLOSE, eef[:2], es["anchor"])
+  new_es = dict(es, phase=new_phase, stage=new_stage, timer=new_timer, anchor=anchor)
   return action.astype(f32), new_es
 
 

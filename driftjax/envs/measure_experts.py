@@ -26,8 +26,12 @@ from driftjax.envs import tabletop as tt
 BEGIN, END = "<!-- expert-table:begin -->", "<!-- expert-table:end -->"
 
 
-def measure_suite(name: str, episodes: int, seed: int = 0, batch_size: int | None = None) -> dict:
-  """Success rate and mean episode length (steps to first success) per task of a suite."""
+def measure_suite(name: str, episodes: int, seed: int = 0, batch_size: int | None = None,
+                  backend: str = "mjx") -> dict:
+  """Success rate and mean episode length (steps to first success) per task of a suite.
+
+  ``backend``: "mjx" (the jitted, vmapped MJX rollout) or "c" (MuJoCo C reference, CPU).
+  """
   suite = tt.make_suite(name)
   nt = len(suite.tasks)
   total = nt * episodes
@@ -44,6 +48,14 @@ def measure_suite(name: str, episodes: int, seed: int = 0, batch_size: int | Non
     key, k1, k2 = jax.random.split(key, 3)
     tids = jnp.asarray(ids[start:start + batch_size], jnp.int32)
     inits = sample(jax.random.split(k1, batch_size), tids)
+    if backend == "c":
+      from driftjax.envs import cpu_sim
+
+      ok, first, fin = cpu_sim.expert_rollout_c(suite, np.asarray(tids), jax.tree.map(np.asarray, inits), k2)
+      succ_all.append(ok)
+      len_all.append(first)
+      finite_all.append(fin)
+      continue
     _, traj = run(tids, inits, jax.random.split(k2, batch_size))
     s = np.asarray(traj["success"])
     succ_all.append(s.any(0))
@@ -66,7 +78,36 @@ def measure_suite(name: str, episodes: int, seed: int = 0, batch_size: int | Non
         "budget": suite.tasks[t].max_steps,
         "all_finite": bool(fin[m].all()),
     })
-  return {"suite": name, "seconds": time.time() - t0, "device": str(jax.devices()[0]), "tasks": rows}
+  device = "MuJoCo C (CPU reference backend)" if backend == "c" else f"MJX on {jax.devices()[0]}"
+  return {"suite": name, "seconds": time.time() - t0, "device": device, "backend": backend, "tasks": rows}
+
+
+def random_action_check(name: str, steps: int, seed: int = 0, backend: str = "mjx") -> bool:
+  """Uniform random actions for ``steps`` control steps on every task (eval state 0): no NaN?"""
+  suite = tt.make_suite(name)
+  nt = len(suite.tasks)
+  tids = np.arange(nt, dtype=np.int32)
+  inits = jax.tree.map(lambda x: x[:, 0], suite.all_init_states())
+  rng = np.random.default_rng(seed)
+  if backend == "c":
+    from driftjax.envs import cpu_sim
+
+    sim = cpu_sim.CBatch(suite, tids, inits)
+    for _ in range(steps):
+      sim.step(rng.uniform(-1, 1, (nt, 7)))
+    return bool(sim.finite().all())
+
+  @jax.jit
+  def run(key):
+    st = jax.vmap(suite.reset)(jnp.asarray(tids), jax.tree.map(jnp.asarray, inits))
+
+    def body(st, k):
+      st = jax.vmap(suite.step)(st, jax.random.uniform(k, (nt, 7), minval=-1.0, maxval=1.0))
+      return st, jax.vmap(suite.is_finite)(st)
+
+    return jax.lax.scan(body, st, jax.random.split(key, steps))[1]
+
+  return bool(np.asarray(run(jax.random.key(seed))).all())
 
 
 def table_markdown(results: list[dict]) -> str:
@@ -98,11 +139,19 @@ def main(argv=None):
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default=None, help="directory for expert_success.json")
   p.add_argument("--docs", default=None, help="markdown file whose expert table to replace")
+  p.add_argument("--backend", default="mjx", choices=("mjx", "c"),
+                 help="mjx (default; use on GPU) or c (MuJoCo C reference, fast on a small CPU)")
+  p.add_argument("--random-steps", type=int, default=0,
+                 help="also run this many uniform-random-action steps per task and check for NaN")
   args = p.parse_args(argv)
   names = tt.SUITE_NAMES if args.suite == "all" else tuple(args.suite.split(","))
   results = []
   for n in names:
-    r = measure_suite(n, args.episodes, args.seed, args.batch_size)
+    r = measure_suite(n, args.episodes, args.seed, args.batch_size, args.backend)
+    if args.random_steps:
+      r["random_actions"] = {"steps": args.random_steps,
+                             "finite": random_action_check(n, args.random_steps, args.seed, args.backend)}
+      print(f"{n}: random actions {args.random_steps} steps, all finite: {r['random_actions']['finite']}")
     results.append(r)
     for row in r["tasks"]:
       print(f"{n:8s} {row['task']:45s} {100 * row['success_rate']:5.1f}%  steps {row['mean_steps']:.0f}"
@@ -114,7 +163,13 @@ def main(argv=None):
       json.dump(results, f, indent=2)
   if args.docs:
     note = (f"Measured with `python -m driftjax.envs.measure_experts --suite {args.suite} --episodes "
-            f"{args.episodes}` on {results[0]['device']} (randomized demo initial states, seed {args.seed}).")
+            f"{args.episodes} --backend {args.backend}` on {results[0]['device']} (randomized demo "
+            f"initial states, seed {args.seed}).")
+    rnd = [r for r in results if "random_actions" in r]
+    if rnd:
+      note += " Random actions, {} steps per task: {}.".format(
+          rnd[0]["random_actions"]["steps"],
+          ", ".join(f"{r['suite']} {'no NaN' if r['random_actions']['finite'] else 'NaN FOUND'}" for r in rnd))
     write_docs(args.docs, results, note)
 
 

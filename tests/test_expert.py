@@ -1,0 +1,70 @@
+"""Scripted demonstrators: small CPU checks (MuJoCo C backend) plus GPU-only MJX sweeps.
+
+The full >= 95% per-task measurement is `python -m driftjax.envs.measure_experts` (docs/envs.md).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from driftjax.envs import cpu_sim
+from driftjax.envs import expert as ex
+from driftjax.envs import tabletop as tt
+
+
+@pytest.mark.parametrize("suite_name,task", [("spatial", 0), ("goal", 4)])
+def test_expert_solves_task_on_mujoco_c(suite_name, task):
+  suite = tt.make_suite(suite_name)
+  inits = {k: v[:3] for k, v in suite.init_states(task).items()}
+  ok, steps, finite = cpu_sim.expert_rollout_c(suite, np.full(3, task), inits, jax.random.key(1))
+  assert finite.all()
+  assert ok.all(), f"{suite_name}/{suite.tasks[task].name}: steps to success {steps}"
+  assert (steps < suite.max_steps).all()
+
+
+def test_expert_modes_differ_between_episodes():
+  suite = tt.make_suite("spatial")
+  keys = jax.random.split(jax.random.key(0), 64)
+  es = jax.vmap(lambda k: ex.expert_init(suite, k, 0, None))(keys)
+  assert len(np.unique(np.asarray(es["via"][:, 0]))) == 3  # straight / left / right approach
+  assert len(np.unique(np.asarray(es["yaw_mode"][:, 0]))) == 3
+  assert np.asarray(es["gain"]).std() > 0.05
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("suite_name", tt.SUITE_NAMES)
+def test_mjx_expert_success_every_task(suite_name):
+  suite = tt.make_suite(suite_name)
+  episodes = 20
+  nt = len(suite.tasks)
+  tids = jnp.asarray(np.repeat(np.arange(nt), episodes), jnp.int32)
+  keys = jax.random.split(jax.random.key(0), nt * episodes)
+  inits = jax.vmap(suite.sample_init)(keys, tids)
+  run = jax.jit(lambda t, i, k: ex.rollout(suite, t, i, k, suite.max_steps))
+  _, traj = run(tids, inits, jax.random.split(jax.random.key(1), nt * episodes))
+  succ = np.asarray(traj["success"]).any(0).reshape(nt, episodes).mean(1)
+  assert np.asarray(traj["finite"]).all()
+  assert (succ >= 0.9).all(), dict(zip([t.name for t in suite.tasks], succ))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("suite_name", tt.SUITE_NAMES)
+def test_random_actions_1000_steps_no_nan(suite_name):
+  suite = tt.make_suite(suite_name)
+  nt = len(suite.tasks)
+  tids = jnp.arange(nt, dtype=jnp.int32)
+  inits = jax.tree.map(lambda x: jnp.asarray(x[:, 0]), suite.all_init_states())
+
+  @jax.jit
+  def run(key):
+    st = jax.vmap(suite.reset)(tids, inits)
+
+    def body(st, k):
+      a = jax.random.uniform(k, (nt, 7), minval=-1.0, maxval=1.0)
+      st = jax.vmap(suite.step)(st, a)
+      return st, jax.vmap(suite.is_finite)(st)
+
+    return jax.lax.scan(body, st, jax.random.split(key, 1000))[1]
+
+  assert np.asarray(run(jax.random.key(0))).all()
