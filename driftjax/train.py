@@ -281,7 +281,8 @@ def build_training(config, model_config, mesh) -> TrainingParts:
         params = initial_params(config, model_config, k_params, mesh, state_sh["params"])
         state = {
             "step": jnp.zeros((), jnp.int32),
-            "rng": jax.random.key_data(k_rng),
+            # A fresh buffer: the step donates its state, which must never free k_rng itself.
+            "rng": jnp.copy(jax.random.key_data(k_rng)),
             "params": params,
             "ema_params": jax.tree.map(jnp.copy, params),
             "opt_state": jax.jit(tx.init, out_shardings=state_sh["opt_state"])(params),

@@ -228,8 +228,8 @@ def test_missing_video_library_is_a_clear_error(good_v21, tmp_path, monkeypatch)
 
 def test_video_columns_decode(tmp_path):
     """Video-backed cameras (v2.1 layout) decode to the encoded frames (needs PyAV to
-    write the test video; CI without the optional `av` package skips it)."""
-    av = pytest.importorskip("av")
+    write the test video; it is in the test extra)."""
+    import av
     root = write_synthetic_dataset(tmp_path / "ds", lengths=(4, 6), image_size=16)
     yy, xx = np.mgrid[:16, :16]
     frames = np.stack(

@@ -79,7 +79,7 @@ def test_config_errors_name_the_valid_keys():
 
 
 def test_killed_run_resumes_to_the_same_params(dataset, tmp_path):
-    steps = ["--config.train.steps=160", "--config.train.save_every=20", "--config.train.log_every=20"]
+    steps = ["--config.train.steps=60", "--config.train.save_every=10", "--config.train.log_every=10"]
     straight = _run(_train_cmd(dataset, tmp_path / "straight", *steps))
     assert straight.returncode == 0, straight.stderr[-3000:]
 
@@ -88,14 +88,14 @@ def test_killed_run_resumes_to_the_same_params(dataset, tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 600
     while time.time() < deadline and proc.poll() is None:
-        if (killed_dir / "checkpoints" / "40" / "commit_success.txt").exists():
+        if (killed_dir / "checkpoints" / "20" / "commit_success.txt").exists():
             break
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
     last = ckpt_lib.Checkpointer(killed_dir).latest_step()
-    assert last is not None and last < 160, last
+    assert last is not None and last < 60, last
 
     again = _run(_train_cmd(dataset, killed_dir, *steps))
     assert again.returncode == 1 and "--resume" in again.stderr  # never overwrite a run
@@ -106,7 +106,7 @@ def test_killed_run_resumes_to_the_same_params(dataset, tmp_path):
 
     a, meta_a = _final_params(tmp_path / "straight")
     b, meta_b = _final_params(killed_dir)
-    assert meta_a["step"] == meta_b["step"] == 160
+    assert meta_a["step"] == meta_b["step"] == 60
     assert meta_a["data_position"] == meta_b["data_position"]
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -115,9 +115,10 @@ def test_killed_run_resumes_to_the_same_params(dataset, tmp_path):
     other = _run(_train_cmd(dataset, killed_dir, *steps, "--config.method=flow", "--resume"))
     assert other.returncode == 1 and "different config" in other.stderr and "method" in other.stderr
     # ... and so is a damaged one.
-    victim = next(p for p in (killed_dir / "checkpoints" / "160" / "params").rglob("*") if p.is_file() and p.stat().st_size > 0 and "METADATA" not in p.name)
-    victim.write_bytes(b"garbage")
-    broken = _run(_train_cmd(dataset, killed_dir, "--config.train.steps=200", "--resume"))
+    files = [p for p in (killed_dir / "checkpoints" / "60" / "params").rglob("*") if p.is_file()]
+    victim = max(files, key=lambda p: p.stat().st_size)  # the array data
+    victim.write_bytes(b"garbage" * 10)
+    broken = _run(_train_cmd(dataset, killed_dir, "--config.train.steps=80", "--resume"))
     assert broken.returncode == 1 and "cannot be restored" in broken.stderr, broken.stderr[-2000:]
 
 
