@@ -68,3 +68,23 @@ def test_random_actions_1000_steps_no_nan(suite_name):
     return jax.lax.scan(body, st, jax.random.split(key, 1000))[1]
 
   assert np.asarray(run(jax.random.key(0))).all()
+
+
+def test_generate_keeps_only_successful_episodes_cut_after_success():
+  from driftjax.envs import generate as gen
+
+  t, b = 12, 3
+  succ = np.zeros((t, b), bool)
+  succ[4:, 0] = True  # succeeds at step 4
+  succ[11, 2] = True  # succeeds at the last step
+  traj = {"success": succ, "state": np.random.rand(t, b, 8).astype(np.float32),
+          "actions": np.random.rand(t, b, 7).astype(np.float32),
+          "image": np.zeros((t, b, 8, 8, 3), np.uint8), "wrist_image": np.zeros((t, b, 8, 8, 3), np.uint8)}
+  eps = dict(gen.episodes_from_traj(traj))
+  assert sorted(eps) == [0, 2]
+  assert len(eps[0]["actions"]) == 5 + gen.EXTRA_STEPS_AFTER_SUCCESS
+  assert len(eps[2]["state"]) == t
+  np.testing.assert_array_equal(eps[0]["state"], traj["state"][:10, 0])
+  assert set(eps[0]) == {"image", "wrist_image", "state", "actions"}
+  feats = gen.features((8, 8))
+  assert feats["image"]["shape"] == (8, 8, 3) and feats["state"]["shape"] == (8,)

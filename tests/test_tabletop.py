@@ -77,9 +77,10 @@ def test_state_observation_and_finiteness(rollout):
 def test_expert_moves_toward_the_target_cube(suite, rollout):
   start = rollout["st0"]
   cube = np.asarray(suite.entity_pos(jax.tree.map(lambda x: x[0], start)))[0]
-  eef0 = rollout["states"][0, 0, :3]
+  eef0 = np.asarray(start.data.site_xpos[0, suite.site_id])
   eef1 = rollout["states"][-1, 0, :3]
-  assert np.linalg.norm(eef1[:2] - cube[:2]) < np.linalg.norm(eef0[:2] - cube[:2]) - 0.03
+  # From 25 cm above the table down toward the hover point above the cube.
+  assert np.linalg.norm(eef1 - cube) < np.linalg.norm(eef0 - cube) - 0.05
 
 
 def test_mjx_tracks_mujoco_c_under_the_same_actions(suite, rollout):

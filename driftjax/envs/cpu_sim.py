@@ -115,3 +115,70 @@ def expert_rollout_c(suite: tt.Suite, task_ids: np.ndarray, inits: dict, key: ja
     if (first > 0).all():
       break
   return first > 0, first, sim.finite()
+
+
+def make_renderer(suite: tt.Suite, batch: int):
+  """Jitted (B, 2, H, W, 3) uint8 camera images of a CBatch (agentview, wrist).
+
+  The ray caster only reads geom and camera poses, so those are copied from the C data into a
+  template ``mjx.Data`` (no full ``put_data`` per step).
+  """
+  from mujoco import mjx
+
+  template = mjx.make_data(suite.mjx_model)
+
+  @jax.jit
+  def render(geom_xpos, geom_xmat, cam_xpos, cam_xmat):
+    def one(gp, gm, cp, cm):
+      d = template.replace(geom_xpos=gp, geom_xmat=gm, cam_xpos=cp, cam_xmat=cm)
+      return suite.render_cameras(tt.TabletopState(data=d, task_id=jnp.zeros((), jnp.int32),
+                                                   t=jnp.zeros((), jnp.int32)))
+
+    return jax.vmap(one)(geom_xpos, geom_xmat, cam_xpos, cam_xmat)
+
+  def call(sim: CBatch) -> np.ndarray:
+    f = lambda name, shape: np.stack([getattr(d, name).reshape(shape) for d in sim.datas]).astype(np.float32)
+    ng, nc = suite.mj_model.ngeom, suite.mj_model.ncam
+    return np.asarray(render(f("geom_xpos", (ng, 3)), f("geom_xmat", (ng, 3, 3)), f("cam_xpos", (nc, 3)),
+                             f("cam_xmat", (nc, 3, 3))))
+
+  del batch
+  return call
+
+
+def expert_episodes_c(suite: tt.Suite, task_ids: np.ndarray, inits: dict, key: jax.Array,
+                      images: bool = True, num_steps: int | None = None) -> dict:
+  """Expert rollout on MuJoCo C recording a (T, B, ...) trajectory like ``expert.rollout``."""
+  num_steps = num_steps or suite.max_steps
+  b = len(task_ids)
+  sim = CBatch(suite, task_ids, inits)
+  tids = jnp.asarray(task_ids, jnp.int32)
+  es = jax.vmap(lambda k, t: ex.expert_init(suite, k, t, None))(jax.random.split(key, b), tids)
+  act = jax.jit(jax.vmap(lambda e, p: ex.expert_act_privileged(suite, e, p)))
+  pred = jax.jit(jax.vmap(lambda p, t: jnp.all(suite.predicates_from_pos(p, t))))
+  state_fn = jax.jit(jax.vmap(_state_from_priv))
+  render = make_renderer(suite, b) if images else None
+  out = {k: [] for k in ("state", "actions", "success", "finite") + (("image", "wrist_image") if images else ())}
+  done = np.zeros(b, bool)
+  for _ in range(num_steps):
+    priv = sim.privileged()
+    out["state"].append(np.asarray(state_fn(priv, np.stack([d.qpos[7:9] for d in sim.datas]))))
+    if images:
+      imgs = render(sim)
+      out["image"].append(imgs[:, 0])
+      out["wrist_image"].append(imgs[:, 1])
+    a, es = act(es, priv)
+    a = np.asarray(a)
+    out["actions"].append(a)
+    sim.step(a)
+    ok = np.asarray(pred(jnp.asarray(sim.privileged()["pos"]), tids))
+    out["success"].append(ok)
+    out["finite"].append(sim.finite())
+    done |= ok
+  return {k: np.stack(v) for k, v in out.items()}
+
+
+def _state_from_priv(priv, fingers):
+  from driftjax.envs import geometry as geo
+
+  return jnp.concatenate([priv["eef"], geo.mat_to_axis_angle(priv["rot"]), fingers]).astype(jnp.float32)

@@ -61,8 +61,11 @@ def episodes_from_traj(traj: dict, max_len: int | None = None):
 
 def generate_suite(suite_name: str, episodes_per_task: int, out: str, *, image_size: int = 64,
                    batch_size: int = 50, seed: int = 0, max_attempts: int = 4, progress: bool = True,
-                   writer_factory=None) -> dict:
+                   writer_factory=None, backend: str = "mjx") -> dict:
   """Generate ``episodes_per_task`` successful demos per task of a suite into ``out``.
+
+  ``backend``: "mjx" (one jitted scan per batch; use on GPU) or "c" (MuJoCo C physics with the
+  same controller and expert, images from the same JAX ray caster; practical on a small CPU).
 
   Returns a summary dict: per-task attempted / kept counts.
   """
@@ -76,7 +79,7 @@ def generate_suite(suite_name: str, episodes_per_task: int, out: str, *, image_s
     writer_factory = lambda root: LeRobotWriter(root, fps=tt.CONTROL_HZ, features=features(suite.image_size),
                                                  robot_type="panda")
   writer = writer_factory(out)
-  rollout = _make_rollout(suite, suite.max_steps, images=True)
+  rollout = _make_rollout(suite, suite.max_steps, images=True) if backend == "mjx" else None
   sample = jax.jit(jax.vmap(suite.sample_init))
   kept = np.zeros(num_tasks, int)
   tried = np.zeros(num_tasks, int)
@@ -95,8 +98,13 @@ def generate_suite(suite_name: str, episodes_per_task: int, out: str, *, image_s
     key, k1, k2 = jax.random.split(key, 3)
     tids = jnp.asarray(task_ids, jnp.int32)
     inits = sample(jax.random.split(k1, batch_size), tids)
-    _, traj = rollout(tids, inits, jax.random.split(k2, batch_size))
-    traj = jax.device_get(traj)
+    if backend == "c":
+      from driftjax.envs import cpu_sim
+
+      traj = cpu_sim.expert_episodes_c(suite, task_ids, jax.tree.map(np.asarray, inits), k2)
+    else:
+      _, traj = rollout(tids, inits, jax.random.split(k2, batch_size))
+      traj = jax.device_get(traj)
     for b, frames in episodes_from_traj(traj):
       t = int(task_ids[b])
       if kept[t] >= episodes_per_task:
@@ -119,7 +127,10 @@ def main(argv=None):
   p.add_argument("--image-size", type=int, default=64, help="square camera resolution (64 on CPU; 128/224 on GPU)")
   p.add_argument("--batch-size", type=int, default=50, help="episodes per jitted rollout")
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--backend", default=None, choices=("mjx", "c"),
+                 help="physics backend; default mjx on GPU/TPU, c (MuJoCo C) on CPU")
   args = p.parse_args(argv)
+  backend = args.backend or ("mjx" if jax.default_backend() != "cpu" else "c")
   names = tt.SUITE_NAMES if args.suite == "all" else tuple(args.suite.split(","))
   for n in names:
     if n not in tt.SUITE_NAMES:
@@ -128,8 +139,8 @@ def main(argv=None):
     root = os.path.join(args.out, n) if len(names) > 1 or args.suite == "all" else args.out
     t0 = time.time()
     summary = generate_suite(n, args.episodes_per_task, root, image_size=args.image_size,
-                             batch_size=args.batch_size, seed=args.seed)
-    print(f"{n}: kept {sum(summary['kept'])} episodes ({summary['kept']}) of "
+                             batch_size=args.batch_size, seed=args.seed, backend=backend)
+    print(f"{n} [{backend}]: kept {sum(summary['kept'])} episodes ({summary['kept']}) of "
           f"{sum(summary['attempted'])} attempted in {time.time() - t0:.0f} s -> {root}")
 
 

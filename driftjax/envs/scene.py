@@ -204,8 +204,8 @@ def look_at_xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
   return np.concatenate([x, y])
 
 
-AGENTVIEW_POS = (1.15, 0.0, 0.62)
-AGENTVIEW_TARGET = (0.45, 0.0, 0.02)
+AGENTVIEW_POS = (0.98, 0.0, 0.52)
+AGENTVIEW_TARGET = (0.47, 0.0, 0.0)
 
 _PANDA = """
 <body name="link0" childclass="panda">
