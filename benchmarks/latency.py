@@ -23,6 +23,7 @@ import platform
 import statistics
 import sys
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -45,7 +46,9 @@ def _timeit(fn, *args, iters: int, warmup: int) -> dict:
 def _observation(cfg: M.ModelConfig, key) -> M.Observation:
     k1, k2 = jax.random.split(key)
     images = jax.random.uniform(k1, (1, cfg.num_cameras, cfg.image_size, cfg.image_size, 3), minval=-1, maxval=1)
-    ids, mask = M.tokenize_prompt("put the bowl on the plate", state=np.zeros(8), max_len=cfg.max_token_len)
+    with warnings.catch_warnings():  # tiny's 64 tokens truncate this prompt; latency does not care
+        warnings.simplefilter("ignore", UserWarning)
+        ids, mask = M.tokenize_prompt("put the bowl on the plate", state=np.zeros(8), max_len=cfg.max_token_len)
     return M.Observation(
         images=images,
         image_mask=jnp.ones((1, cfg.num_cameras), bool),

@@ -169,24 +169,39 @@ def _norms(tree):
     return {k: float(jnp.sqrt(jnp.sum(jnp.square(v)))) for k, v in flatten(tree).items()}
 
 
-def _train_step(method, *, frozen=False):
+def _train_step(method):
+    """One SGD step (and, for drift, the same step with a frozen backbone, in the same
+    compiled program: the forward passes are shared) plus sampling from the stepped params."""
     params = M.init_params(CFG, jax.random.key(13), method=method)
     batch = make_batch(CFG, jax.random.key(14))
-    loss_fn = make_loss(method, CFG, num_siblings=4, freeze_backbone=frozen)
+    loss_fn = make_loss(method, CFG, num_siblings=4)
+    frozen_fn = make_loss(method, CFG, num_siblings=4, freeze_backbone=True)
+    steps = 10 if method == "flow" else 1
 
     @jax.jit
     def step(p, key):
         (loss, metrics), g = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, key)
-        return jax.tree.map(lambda w, d: w - 1e-2 * d, p, g), g, loss, metrics
+        new = jax.tree.map(lambda w, d: w - 1e-2 * d, p, g)
+        out = {"new": new, "grads": g, "loss": loss, "metrics": metrics}
+        if method == "drift":
+            out["frozen_grads"] = jax.grad(lambda p: frozen_fn(p, batch, key)[0])(p)
+        else:
+            out["actions"] = M.sample_actions(new, CFG, batch["obs"], key, method=method, num_steps=steps)
+        return out
 
-    new, g, loss, metrics = step(params, jax.random.key(15))
-    return {"params": params, "new": new, "grads": _norms(g), "loss": loss, "metrics": metrics, "batch": batch}
+    out = step(params, jax.random.key(15))
+    if method == "drift":  # the public entry point, compiled once and shared with other tests
+        out["actions"] = M.sample_actions(out["new"], CFG, batch["obs"], jax.random.key(4), method="drift", num_steps=1)
+    out["grads"] = _norms(out["grads"])
+    if "frozen_grads" in out:
+        out["frozen_grads"] = _norms(out["frozen_grads"])
+    return {**out, "params": params, "batch": batch}
 
 
 @pytest.fixture(scope="module")
 def trained():
-    """One SGD step of every head (and of drift with a frozen backbone), computed once."""
-    return {**{m: _train_step(m) for m in M.METHODS}, "drift_frozen": _train_step("drift", frozen=True)}
+    """One SGD step of every head, computed once."""
+    return {m: _train_step(m) for m in M.METHODS}
 
 
 def test_gradients_reach_backbone_and_expert(trained):
@@ -205,7 +220,7 @@ def test_gradients_reach_backbone_and_expert(trained):
 
 
 def test_frozen_backbone_gets_exactly_zero_gradient(trained):
-    g = trained["drift_frozen"]["grads"]
+    g = trained["drift"]["frozen_grads"]
     backbone = {k: v for k, v in g.items() if M.is_backbone_path(k)}
     expert = {k: v for k, v in g.items() if not M.is_backbone_path(k)}
     assert backbone and all(v == 0.0 for v in backbone.values())
@@ -256,7 +271,7 @@ def test_extra_time_inputs_start_at_zero(params, prefix):
         outs = {"flow": M.velocity(params, CFG, cache, x, t)}
         for m, p in converted.items():
             for second in (0.0, 0.5):
-                outs[(m, second)] = M.velocity(p, CFG, cache, x, t, method=m, second=jnp.full((2,), second))
+                outs[f"{m}@{second}"] = M.velocity(p, CFG, cache, x, t, method=m, second=jnp.full((2,), second))
         return outs
 
     outs = run(params, converted, *prefix)
@@ -269,12 +284,14 @@ def test_extra_time_inputs_start_at_zero(params, prefix):
 @pytest.mark.parametrize("method", M.METHODS)
 def test_every_head_trains_a_step_and_samples(trained, method):
     r = trained[method]
-    params, p1, loss, metrics, batch = r["params"], r["new"], r["loss"], r["metrics"], r["batch"]
+    params, p1, loss, metrics, acts = r["params"], r["new"], r["loss"], r["metrics"], r["actions"]
     assert np.isfinite(float(loss)), method
     assert metrics and all(jnp.ndim(v) == 0 and np.isfinite(float(v)) for v in metrics.values()), metrics
     assert any(float(jnp.max(jnp.abs(a - b))) > 0 for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(params)))
-    steps = 10 if method == "flow" else 1
-    acts = M.sample_actions(p1, CFG, batch["obs"], jax.random.key(16), method=method, num_steps=steps)
+    if method == "snapflow":  # the loss is the issue's weighted sum
+        np.testing.assert_allclose(
+            float(loss), 0.5 * float(metrics["flow_mse"]) + 0.05 * float(metrics["shortcut_mse"]), rtol=1e-6
+        )
     assert acts.shape == (2, CFG.action_horizon, CFG.action_dim) and acts.dtype == jnp.float32
     assert bool(jnp.all(jnp.isfinite(acts)))
 
@@ -284,13 +301,18 @@ def test_bf16_compute_with_fp32_params_is_finite():
     params = M.init_params(cfg, jax.random.key(17), method="drift")
     batch = make_batch(cfg, jax.random.key(18))
     loss_fn = make_loss("drift", cfg, num_siblings=4)
-    (loss, _), g = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(params, batch, jax.random.key(19))
+
+    @jax.jit
+    def run(p, key):
+        (loss, _), g = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, key)
+        cache = M.encode_prefix(p, cfg, batch["obs"])
+        return loss, g, cache.k.dtype == jnp.bfloat16, M.sample_from_cache(p, cfg, cache, batch["actions"], method="flow", num_steps=2)
+
+    loss, g, cache_is_bf16, acts = run(params, jax.random.key(19))
     assert np.isfinite(float(loss))
     assert all(leaf.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(g))
     assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(params))
-    cache = jax.jit(lambda p, o: M.encode_prefix(p, cfg, o))(params, batch["obs"])
-    assert cache.k.dtype == jnp.bfloat16
-    acts = M.sample_actions(params, cfg, batch["obs"], jax.random.key(20), method="flow", num_steps=2)
+    assert bool(cache_is_bf16)
     assert acts.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(acts)))
 
 

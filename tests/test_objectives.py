@@ -30,14 +30,20 @@ def test_invalid_demo_coordinates_do_not_matter_to_drifting(setup):
     # (For the flow family the demo is also the network's input x_t, so only the loss terms
     # are masked there; see test_flow_loss_is_masked_mse_of_velocity.)
     params, batch = setup
-    loss_fn = jax.jit(make_loss("drift", CFG, num_siblings=4))
     key = jax.random.key(2)
-    l1, _ = loss_fn(params, batch, key)
-    l2, _ = loss_fn(params, _perturb_invalid(batch), key)
-    np.testing.assert_allclose(float(l1), float(l2), rtol=1e-6)
-    # while a valid coordinate does matter
-    l3, _ = loss_fn(params, {**batch, "actions": batch["actions"].at[0, 0, 0].add(1.0)}, key)
-    assert abs(float(l3) - float(l1)) > 1e-7
+    fns = {g: make_loss("drift", CFG, geometry=g, num_siblings=4) for g in ("pdtd", "chunk", "step")}
+    batches = {
+        "base": batch,
+        "invalid": _perturb_invalid(batch),
+        "valid": {**batch, "actions": batch["actions"].at[0, 0, 0].add(1.0)},
+    }
+    out = jax.jit(lambda p, bs: {(g + "/" + b): f(p, bs[b], key) for g, f in fns.items() for b in bs})(params, batches)
+    for g in fns:
+        (l1, m1), (l2, _), (l3, _) = out[g + "/base"], out[g + "/invalid"], out[g + "/valid"]
+        assert np.isfinite(float(l1)) and "ruler" in m1, g
+        np.testing.assert_allclose(float(l1), float(l2), rtol=1e-6, err_msg=g)
+        assert abs(float(l3) - float(l1)) > 1e-7, g  # while a valid coordinate does matter
+    assert float(out["chunk/base"][0]) != float(out["step/base"][0])
 
 
 def test_flow_loss_is_masked_mse_of_velocity(setup):
@@ -85,13 +91,6 @@ def test_meanflow_times_and_jvp_direction(setup):
     assert np.isfinite(float(loss)) and float(loss) < 1.0 + 1e-5  # adaptive weight: l / (l + 0.01) < 1 per sample
 
 
-def test_snapflow_loss_weights(setup):
-    params, batch = setup
-    p = M.convert_params(params, CFG, jax.random.key(9), method="snapflow")
-    loss, m = jax.jit(make_loss("snapflow", CFG))(p, batch, jax.random.key(10))
-    np.testing.assert_allclose(float(loss), 0.5 * float(m["flow_mse"]) + 0.05 * float(m["shortcut_mse"]), rtol=1e-6)
-
-
 def test_make_loss_rejects_bad_options():
     with pytest.raises(ValueError, match="geometry"):
         make_loss("drift", CFG, geometry="diag")
@@ -99,12 +98,3 @@ def test_make_loss_rejects_bad_options():
         make_loss("ddim", CFG)
     with pytest.raises(ValueError, match="siblings"):
         make_loss("drift", CFG, num_siblings=1)
-
-
-def test_drift_geometries_run(setup):
-    params, batch = setup
-    fns = {g: make_loss("drift", CFG, geometry=g, num_siblings=4) for g in ("chunk", "step")}
-    out = jax.jit(lambda p, b: {g: f(p, b, jax.random.key(11)) for g, f in fns.items()})(params, batch)
-    for g, (loss, metrics) in out.items():
-        assert np.isfinite(float(loss)) and "ruler" in metrics, g
-    assert float(out["chunk"][0]) != float(out["step"][0])

@@ -115,7 +115,7 @@ _PRESETS = {
         image_size=32,
         num_cameras=2,
         action_horizon=10,
-        max_token_len=16,
+        max_token_len=64,  # room for a byte-level prompt with a discretized 8-dim state
         remat=False,
         unroll_layers=True,
     ),
@@ -139,7 +139,7 @@ _PRESETS = {
         image_size=224,
         num_cameras=2,
         action_horizon=10,
-        max_token_len=48,
+        max_token_len=128,  # byte-level prompt + discretized state
     ),
     # pi0.5 as published in openpi: So400m/14 + Gemma-2B + Gemma-300M expert (~3.35B).
     "pi05": ModelConfig(name="pi05", action_horizon=10, max_token_len=200, dtype="bfloat16"),
