@@ -235,7 +235,7 @@ FLOAT32_SPECS = [
 ]
 # bf16 vs openpi's bf16: both round differently from float32 (openpi's own bf16-vs-fp32 gap
 # is ~6e-3 relative on v_t), so compare relative to the tensor's scale, loosely.
-# Measured on CPU (jax 0.10): prefix_tokens 1.6e-2, suffix_out 8e-3, v_t 3.5e-3, actions 8e-4
+# Measured on CPU (jax 0.10): prefix_tokens 1.8e-2, suffix_out 8e-3, v_t 3.6e-3, actions 1e-3
 # (bf16 ulps compound differently through 27 ViT layers depending on XLA's fusions).
 BF16_SPECS = [
     ("prefix_tokens", "out_bf16/prefix_tokens", 0, 4e-2),
@@ -266,3 +266,28 @@ def test_parity_bfloat16(openpi_params, ref):
     # are closer to openpi's bf16 than openpi's float32 v_t is to a changed input (t + 0.1
     # moves v_t by ~1.0, see the fixture's README).
     assert np.max(np.abs(results["v_t"] - ref["out_bf16/v_t"])) < 0.1
+
+
+def test_orbax_checkpoint_leaves_land_where_the_mapping_says():
+    """openpi's released layout (``ckpt_struct``: every leaf holds ``leaf_id + 0.01 * pattern``)
+    loads through ``pretrained.load_openpi_params`` with each leaf at its own path."""
+    _require_fixture()
+    from driftjax.models import pretrained
+
+    leaves = {l["path"]: l for l in json.loads((FIXTURE / "params_tree.json").read_text())["leaves"]}
+    params = pretrained.load_openpi_params(FIXTURE / "ckpt_struct", M.get_preset("openpi_dummy"))
+    flat = M.interop.flatten(params)
+    assert set(flat) == set(leaves)
+    for path, leaf in leaves.items():
+        arr = flat[path]
+        assert arr.shape == tuple(leaf["shape"]), path
+        # The integer part identifies the leaf; the fractional part is a per-index pattern.
+        first = arr.reshape(-1)[:64]
+        np.testing.assert_array_equal(np.floor(first + 1e-3), leaf["struct_leaf_id"], err_msg=path)
+        idx = np.unravel_index(np.arange(first.size), arr.shape)
+        pattern = sum((ax + 1) * i for ax, i in enumerate(idx)) % 97
+        np.testing.assert_allclose(first, leaf["struct_leaf_id"] + 0.01 * pattern, atol=1e-3, err_msg=path)
+    backbone = M.interop.flatten(
+        pretrained.load_openpi_params(FIXTURE / "ckpt_struct", M.get_preset("openpi_dummy"), backbone_only=True)
+    )
+    assert set(backbone) == {p for p in leaves if M.is_backbone_path(p)}

@@ -3,7 +3,7 @@
 Everything is a pure function of a params pytree laid out like openpi's (see docs/model.md).
 """
 
-from driftjax.models import tokenizer
+from driftjax.models import interop, tokenizer
 from driftjax.models.config import PRESETS, ModelConfig, get_preset
 from driftjax.models.interop import params_from_openpi, params_to_openpi
 from driftjax.models.policy import (
@@ -54,6 +54,7 @@ __all__ = [
     "get_preset",
     "init_action_expert",
     "init_params",
+    "interop",
     "is_backbone_path",
     "joint_forward",
     "make_attn_mask",

@@ -44,24 +44,32 @@ def unflatten(flat: Mapping, sep: str = "/") -> dict:
     return out
 
 
-def params_from_openpi(tree: Mapping, config: Optional[ModelConfig] = None, *, dtype=np.float32) -> dict:
+def params_from_openpi(
+    tree: Mapping, config: Optional[ModelConfig] = None, *, dtype=np.float32, backbone_only: bool = False
+) -> dict:
     """openpi pi0.5 params (nested or '/'-flat, optionally ``{"params": ...}``-wrapped and
     with nnx ``/value`` suffixes) -> driftjax params (flow/drift tree).
 
     With ``config`` every leaf is checked against ``init_params(config, method="flow")``
     shapes; missing, unexpected or mis-shaped leaves raise a ValueError listing them.
+    ``backbone_only`` keeps (and checks) only the backbone leaves, e.g. for a PaliGemma
+    checkpoint or before ``reinit_action_expert``.
     """
+    from driftjax.models.policy import init_params, is_backbone_path  # noqa: PLC0415 (import cycle)
+
     if "params" in tree and len(tree) == 1:
         tree = tree["params"]
     flat = flatten(tree) if any(isinstance(v, Mapping) for v in tree.values()) else dict(tree)
     clean = {}
     for k, v in flat.items():
         k = k[: -len("/value")] if k.endswith("/value") else k
+        if backbone_only and not is_backbone_path(k):
+            continue
         clean[k] = np.asarray(v, dtype) if dtype is not None else v
     if config is not None:
-        from driftjax.models.policy import init_params  # noqa: PLC0415 (import cycle)
-
         want = flatten(jax.eval_shape(lambda k: init_params(config, k, method="flow"), jax.random.key(0)))
+        if backbone_only:
+            want = {k: v for k, v in want.items() if is_backbone_path(k)}
         missing = sorted(set(want) - set(clean))
         extra = sorted(set(clean) - set(want))
         bad = sorted(f"{k}: got {tuple(np.shape(clean[k]))}, want {tuple(want[k].shape)}"
