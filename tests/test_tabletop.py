@@ -44,16 +44,19 @@ def rollout(suite):
       return (st, es), (a, obs["state"], jax.vmap(suite.is_finite)(st))
 
     (st, es), (actions, states, finite) = jax.lax.scan(body, (st, es), jax.random.split(key, STEPS))
-    return st0, st, actions, states, finite
+    pos0 = jax.vmap(suite.entity_pos)(st0)
+    success0 = jax.vmap(suite.success)(st0)
+    return st0, st, actions, states, finite, pos0, success0
 
-  st0, st, actions, states, finite = run(task_ids, inits, jax.random.key(0))
+  st0, st, actions, states, finite, pos0, success0 = run(task_ids, inits, jax.random.key(0))
   return dict(task_ids=np.asarray(task_ids), inits=jax.tree.map(np.asarray, inits), st0=st0, st=st,
-              actions=np.asarray(actions), states=np.asarray(states), finite=np.asarray(finite))
+              actions=np.asarray(actions), states=np.asarray(states), finite=np.asarray(finite),
+              pos0=np.asarray(pos0), success0=np.asarray(success0))
 
 
 def test_reset_places_task_entities(suite, rollout):
   st0 = rollout["st0"]
-  pos = np.asarray(jax.vmap(suite.entity_pos)(st0))
+  pos = rollout["pos0"]
   for b, t in enumerate(rollout["task_ids"]):
     for i, e in enumerate(suite.entities):
       if suite.active[t, i]:
@@ -61,7 +64,7 @@ def test_reset_places_task_entities(suite, rollout):
       else:
         assert pos[b, i, 0] > 2.0  # parked
   assert st0.t.shape == (2,) and st0.task_id.dtype == jnp.int32
-  assert not bool(jax.vmap(suite.success)(st0).any())
+  assert not rollout["success0"].any()
 
 
 def test_state_observation_and_finiteness(rollout):
@@ -75,9 +78,8 @@ def test_state_observation_and_finiteness(rollout):
 
 
 def test_expert_moves_toward_the_target_cube(suite, rollout):
-  start = rollout["st0"]
-  cube = np.asarray(suite.entity_pos(jax.tree.map(lambda x: x[0], start)))[0]
-  eef0 = np.asarray(start.data.site_xpos[0, suite.site_id])
+  cube = rollout["pos0"][0, 0]
+  eef0 = np.asarray(rollout["st0"].data.site_xpos)[0, suite.site_id]
   eef1 = rollout["states"][-1, 0, :3]
   # From 25 cm above the table down toward the hover point above the cube.
   assert np.linalg.norm(eef1 - cube) < np.linalg.norm(eef0 - cube) - 0.05
