@@ -26,7 +26,7 @@ def test_expert_solves_task_on_mujoco_c(suite_name, task):
 def test_expert_modes_differ_between_episodes():
   suite = tt.make_suite("spatial")
   keys = jax.random.split(jax.random.key(0), 64)
-  es = jax.vmap(lambda k: ex.expert_init(suite, k, 0, None))(keys)
+  es = jax.jit(jax.vmap(lambda k: ex.expert_init(suite, k, 0, None)))(keys)
   assert len(np.unique(np.asarray(es["via"][:, 0]))) == 3  # straight / left / right approach
   assert len(np.unique(np.asarray(es["yaw_mode"][:, 0]))) == 3
   assert np.asarray(es["gain"]).std() > 0.05
