@@ -117,7 +117,7 @@ def expert_rollout_c(suite: tt.Suite, task_ids: np.ndarray, inits: dict, key: ja
   return first > 0, first, sim.finite()
 
 
-def make_renderer(suite: tt.Suite, batch: int):
+def make_renderer(suite: tt.Suite):
   """Jitted (B, 2, H, W, 3) uint8 camera images of a CBatch (agentview, wrist).
 
   The ray caster only reads geom and camera poses, so those are copied from the C data into a
@@ -142,7 +142,6 @@ def make_renderer(suite: tt.Suite, batch: int):
     return np.asarray(render(f("geom_xpos", (ng, 3)), f("geom_xmat", (ng, 3, 3)), f("cam_xpos", (nc, 3)),
                              f("cam_xmat", (nc, 3, 3))))
 
-  del batch
   return call
 
 
@@ -157,7 +156,7 @@ def expert_episodes_c(suite: tt.Suite, task_ids: np.ndarray, inits: dict, key: j
   act = jax.jit(jax.vmap(lambda e, p: ex.expert_act_privileged(suite, e, p)))
   pred = jax.jit(jax.vmap(lambda p, t: jnp.all(suite.predicates_from_pos(p, t))))
   state_fn = jax.jit(jax.vmap(_state_from_priv))
-  render = make_renderer(suite, b) if images else None
+  render = make_renderer(suite) if images else None
   out = {k: [] for k in ("state", "actions", "success", "finite") + (("image", "wrist_image") if images else ())}
   done = np.zeros(b, bool)
   for _ in range(num_steps):
