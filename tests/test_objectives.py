@@ -32,18 +32,22 @@ def test_invalid_demo_coordinates_do_not_matter_to_drifting(setup):
     params, batch = setup
     key = jax.random.key(2)
     fns = {g: make_loss("drift", CFG, geometry=g, num_siblings=4) for g in ("pdtd", "chunk", "step")}
-    batches = {
-        "base": batch,
-        "invalid": _perturb_invalid(batch),
-        "valid": {**batch, "actions": batch["actions"].at[0, 0, 0].add(1.0)},
-    }
-    out = jax.jit(lambda p, bs: {(g + "/" + b): f(p, bs[b], key) for g, f in fns.items() for b in bs})(params, batches)
-    for g in fns:
-        (l1, m1), (l2, _), (l3, _) = out[g + "/base"], out[g + "/invalid"], out[g + "/valid"]
-        assert np.isfinite(float(l1)) and "ruler" in m1, g
-        np.testing.assert_allclose(float(l1), float(l2), rtol=1e-6, err_msg=g)
-        assert abs(float(l3) - float(l1)) > 1e-7, g  # while a valid coordinate does matter
-    assert float(out["chunk/base"][0]) != float(out["step/base"][0])
+    variants = [batch, _perturb_invalid(batch), {**batch, "actions": batch["actions"].at[0, 0, 0].add(1.0)}]
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *variants)
+
+    @jax.jit
+    def run(p, stacked):
+        # One trace per geometry: the three batch variants are vmapped through one loss.
+        return {g: jax.vmap(lambda b: f(p, b, key))(stacked) for g, f in fns.items()}
+
+    out = run(params, stacked)
+    for g, (losses, metrics) in out.items():
+        l1, l2, l3 = (float(x) for x in losses)
+        assert np.isfinite(l1) and "ruler" in metrics, g
+        np.testing.assert_allclose(l1, l2, rtol=1e-6, err_msg=g)
+        assert abs(l3 - l1) > 1e-7, g  # while a valid coordinate does matter
+    assert float(out["chunk"][0][0]) != float(out["step"][0][0])
+
 
 
 def test_flow_loss_is_masked_mse_of_velocity(setup):
