@@ -73,3 +73,71 @@ def model_batch(batch: Mapping[str, Any], model_config, tokenizer=None, *, with_
         "dim_mask": np.asarray(batch["dim_mask"], bool),
         "step_mask": np.asarray(batch["step_mask"], bool),
     }
+
+
+# --------------------------------------------------------------------------------------
+# On-device prompts, for rollouts that never leave the accelerator.
+
+_STATE_PREFIX, _STATE_SUFFIX = ", State: ", ";\nAction: "
+
+
+def prompt_heads(instructions, *, max_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """Host side, once per task: BOS + "Task: <instruction>, State: " as byte-token ids.
+
+    Returns (T, max_len) int32 ids (0-padded) and (T,) int32 lengths; feed one row and its
+    length to `device_prompt_tokens`. Byte tokenizer only (its ids are byte + 3).
+    """
+    from driftjax.models.tokenizer import BOS_ID  # noqa: PLC0415
+
+    heads = np.zeros((len(instructions), max_len), np.int32)
+    lengths = np.zeros((len(instructions),), np.int32)
+    for i, text in enumerate(instructions):
+        cleaned = text.strip().replace("_", " ").replace("\n", " ")
+        ids = [BOS_ID] + [b + 3 for b in f"Task: {cleaned}{_STATE_PREFIX}".encode("utf-8")]
+        ids = ids[:max_len]
+        heads[i, : len(ids)] = ids
+        lengths[i] = len(ids)
+    return heads, lengths
+
+
+def device_prompt_tokens(head_ids, head_len, state, *, max_len: int):
+    """pi0.5's state prompt built in JAX, identical to `prompt_tokens` with the byte tokenizer.
+
+    Args:
+      head_ids: (max_len,) int32 and head_len () int32, from `prompt_heads`.
+      state: (S,) float32 normalized valid state dims (discretized into 256 bins here).
+      max_len: output length (longer prompts are cut, as on the host).
+    Returns:
+      tokens (max_len,) int32, mask (max_len,) bool.
+    """
+    import jax.numpy as jnp  # noqa: PLC0415
+
+    edges = jnp.linspace(-1.0, 1.0, 257)[:-1]
+    bins = jnp.digitize(state, edges) - 1  # (S,), in [-1, 255] like np.digitize - 1
+    digit = lambda x: x + ord("0") + 3  # noqa: E731
+    neg = bins < 0
+    b = jnp.abs(bins)
+    hundreds, tens, ones = b // 100, (b // 10) % 10, b % 10
+    n_digits = 1 + (b >= 10) + (b >= 100)
+    # Up to 4 chars per value: [-]digits, then a space (none after the last value).
+    chars = jnp.stack([digit(hundreds), digit(tens), digit(ones)], axis=-1)  # (S, 3)
+    start = 3 - n_digits  # first used digit column
+    cols = jnp.arange(3)[None, :]
+    digit_valid = cols >= start[:, None]
+    minus = jnp.full((state.shape[0], 1), ord("-") + 3)
+    space = jnp.full((state.shape[0], 1), ord(" ") + 3)
+    pieces = jnp.concatenate([minus, chars, space], axis=-1)  # (S, 5)
+    is_last = jnp.arange(state.shape[0]) == state.shape[0] - 1
+    valid = jnp.concatenate([neg[:, None], digit_valid, ~is_last[:, None]], axis=-1)
+    lengths = jnp.sum(valid, axis=-1)
+    offsets = head_len + jnp.cumsum(lengths) - lengths  # start of each value's piece
+    within = jnp.cumsum(valid, axis=-1) - 1
+    pos = jnp.where(valid, offsets[:, None] + within, max_len)
+    tokens = jnp.where(jnp.arange(max_len) < head_len, head_ids, 0)
+    tokens = tokens.at[pos.reshape(-1)].set(pieces.reshape(-1), mode="drop")
+    tail = jnp.asarray([c + 3 for c in _STATE_SUFFIX.encode("utf-8")], jnp.int32)
+    tail_start = head_len + jnp.sum(lengths)
+    tokens = tokens.at[tail_start + jnp.arange(tail.shape[0])].set(tail, mode="drop")
+    total = tail_start + tail.shape[0]
+    mask = jnp.arange(max_len) < total
+    return jnp.where(mask, tokens, 0).astype(jnp.int32), mask

@@ -42,6 +42,7 @@ class LoadedPolicy:
     action_dim: int
     state_dim: int
     num_cameras_trained: int
+    cameras: tuple  # the dataset's camera names, in the model's camera order
 
     def default_num_steps(self) -> int:
         """Integration steps: 1 for one-step heads, else the config's eval setting (10)."""
@@ -115,4 +116,5 @@ def load_policy(run_dir, *, step: int | None = None, use_ema: bool = True, dtype
         action_dim=norm_stats["actions"].dim,
         state_dim=norm_stats["state"].dim,
         num_cameras_trained=int(meta.get("num_cameras", model_config.num_cameras)),
+        cameras=tuple(meta.get("cameras", ("image", "wrist_image"))),
     )

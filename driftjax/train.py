@@ -167,7 +167,7 @@ def load_run_params(run_dir: pathlib.Path, model_config, mesh):
     saved_model = meta["model_config"]
     current = dataclasses.asdict(model_config)
     diffs = {
-        k: (saved_model.get(k), v) for k, v in current.items() if k not in ("dtype", "remat", "name") and saved_model.get(k) != v
+        k: (saved_model.get(k), v) for k, v in current.items() if k not in ("dtype", "remat", "name", "unroll_layers") and saved_model.get(k) != v
     }
     if diffs:
         raise TrainingError(f"init.from={run_dir}: model differs from this run's (checkpoint, run): {diffs}")
@@ -226,21 +226,47 @@ class MetricsLog:
 # The run.
 
 
-def prepare_data(config):
-    """Generates the MJX tabletop demonstrations into ``data.path`` if asked and absent."""
+class _SharedWriter:
+    """One LeRobot writer for several suites: the generator's close() is deferred."""
+
+    def __init__(self, writer):
+        self.writer = writer
+
+    def add_episode(self, frames, task):
+        return self.writer.add_episode(frames, task)
+
+    def close(self):
+        pass
+
+
+def prepare_data(config, image_size: int):
+    """Generates the MJX tabletop demonstrations into ``data.path`` if asked and absent.
+
+    All requested suites go into one dataset, written to a temporary directory and renamed
+    when complete, so an interrupted generation never leaves a half dataset behind.
+    """
     path = pathlib.Path(config.data.path)
     if (path / "meta" / "info.json").is_file() or not config.data.generate:
         return path
-    from driftjax.envs import generate  # the MJX tabletop generator (heavy import)
+    import shutil  # noqa: PLC0415
 
-    print(f"dataset {path} not found: generating tabletop demonstrations ...", flush=True)
-    generate.generate_dataset(
-        path,
-        suites=config.data.generate_suites,
-        episodes_per_task=config.data.generate_episodes_per_task,
-        image_size=model_config_from(config).image_size,
-        seed=config.seed,
-    )
+    from driftjax.data import LeRobotWriter  # noqa: PLC0415
+    from driftjax.envs import generate, tabletop  # noqa: PLC0415 (heavy: MJX)
+
+    suites = tabletop.SUITE_NAMES if config.data.generate_suites == "all" else tuple(config.data.generate_suites.split(","))
+    backend = "mjx" if has_gpu() else "c"
+    tmp = path.with_name(path.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    writer = LeRobotWriter(tmp, fps=tabletop.CONTROL_HZ, features=generate.features((image_size, image_size)), robot_type="panda")
+    shared = _SharedWriter(writer)
+    print(f"dataset {path} not found: generating {config.data.generate_episodes_per_task} demos per task "
+          f"of {suites} ({backend} physics, {image_size}px) ...", flush=True)
+    for name in suites:
+        generate.generate_suite(name, config.data.generate_episodes_per_task, str(tmp), image_size=image_size,
+                                seed=config.seed, writer_factory=lambda root: shared, backend=backend)
+    writer.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp.rename(path)
     return path
 
 
@@ -342,7 +368,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     if latest is not None:
         meta = checkpointer.read_meta(latest)
         ckpt_lib.check_compatible(meta["config"], config_json)
-    data_path = prepare_data(config)
+    data_path = prepare_data(config, model_config.image_size)
     dataset = LeRobotDataset(data_path)
     norm_stats = NormStats.from_json(meta["norm_stats"]) if meta else None
     loader = DataLoader(
@@ -459,7 +485,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
             suites=config.eval.suites,
             episodes_per_task=config.eval.episodes_per_task,
             replan_steps=config.eval.replan_steps,
-            num_steps=config.eval.num_steps,
+            num_steps=config.eval.num_steps if config.method == "flow" else None,
             use_ema=config.eval.use_ema,
             seed=config.seed,
         )

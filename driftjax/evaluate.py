@@ -1,0 +1,347 @@
+"""Batched MJX evaluation: ``python -m driftjax.evaluate --checkpoint RUN_DIR [--suite all]``.
+
+Every (task, initial state) pair of a suite runs in one jitted ``lax.scan`` over control
+steps, vmapped over environments: the policy samples a chunk every ``replan_steps`` steps
+(rendering both cameras, building the prompt with the discretized state, one model call)
+and executes it in between, entirely on device. Success is latched at the first step where
+the task's goal predicates hold within its step budget (LIBERO's rule). Environments are
+processed in fixed-size chunks sized to the device's memory, with a progress bar.
+
+The scripted demonstrators plug into the same code (``--expert``), which proves the
+evaluator itself: they must score >= 95%.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import pathlib
+import sys
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SUITES = ("spatial", "object", "goal", "long")
+
+
+# --------------------------------------------------------------------------------------
+# Policies: init(task_ids, states, keys) -> pstate; act(pstate, states, task_ids, keys, t)
+# -> (actions (N, R, 7), pstate), called every R = replan_steps control steps. ``keys`` are
+# per-environment raw key data (N, 2): an episode never depends on its chunk-mates.
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutPolicy:
+    replan_steps: int
+    init: Callable
+    act: Callable
+    name: str
+
+
+def expert_policy(suite) -> RolloutPolicy:
+    """The scripted demonstrator (privileged state), one action per step."""
+    from driftjax.envs import expert  # noqa: PLC0415
+
+    def init(task_ids, states, keys):
+        keys = jax.random.wrap_key_data(keys)
+        return jax.vmap(lambda k, t, s: expert.expert_init(suite, k, t, s))(keys, task_ids, states)
+
+    def act(es, states, task_ids, keys, t):
+        del task_ids, keys, t
+        actions, es = jax.vmap(lambda e, s: expert.expert_act(suite, e, s))(es, states)
+        return actions[:, None], es
+
+    return RolloutPolicy(replan_steps=1, init=init, act=act, name="scripted expert")
+
+
+def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None) -> RolloutPolicy:
+    """A trained `LoadedPolicy` seeing what a robot would: two cameras, state, instruction."""
+    from driftjax import inputs  # noqa: PLC0415
+    from driftjax.models import Observation, sample_actions  # noqa: PLC0415
+
+    cfg = policy.model_config
+    if suite.image_size != (cfg.image_size, cfg.image_size):
+        raise ValueError(f"suite renders {suite.image_size} but the model takes {cfg.image_size}px images")
+    if policy.config.get("data", {}).get("tokenizer", "byte") != "byte":
+        raise ValueError("on-device evaluation builds prompts with the byte tokenizer only")
+    if replan_steps > cfg.action_horizon:
+        raise ValueError(f"replan_steps={replan_steps} exceeds the action horizon {cfg.action_horizon}")
+    cameras = policy.cameras
+    for cam in cameras:
+        if cam not in ("image", "wrist_image"):
+            raise ValueError(f"checkpoint camera {cam!r} is not one of the tabletop suite's")
+    heads, head_lens = inputs.prompt_heads([t.instruction for t in suite.tasks], max_len=cfg.max_token_len)
+    heads, head_lens = jnp.asarray(heads), jnp.asarray(head_lens)
+    stats_s, stats_a = policy.norm_stats["state"], policy.norm_stats["actions"]
+    s_lo, s_hi = jnp.asarray(stats_s.q01), jnp.asarray(stats_s.q99)
+    a_lo, a_hi = jnp.asarray(stats_a.q01), jnp.asarray(stats_a.q99)
+    steps = policy.default_num_steps() if num_steps is None else num_steps
+    params, method = policy.params, policy.method
+
+    def _normalize(x, lo, hi):
+        rng = hi - lo
+        return jnp.where(rng > 1e-6, (x - lo) / jnp.where(rng > 1e-6, rng, 1.0) * 2.0 - 1.0, 0.0)
+
+    def _unnormalize(y, lo, hi):
+        rng = hi - lo
+        return jnp.where(rng > 1e-6, (y + 1.0) / 2.0 * rng + lo, lo)
+
+    def init(task_ids, states, keys):
+        return ()
+
+    def act(pstate, states, task_ids, keys, t):
+        obs = jax.vmap(suite.observe)(states)
+        images = jnp.stack([obs[c] for c in cameras], axis=1)  # (N, C, S, S, 3) uint8
+        n = images.shape[0]
+        pad = cfg.num_cameras - images.shape[1]
+        image_mask = jnp.concatenate([jnp.ones((n, images.shape[1]), bool), jnp.zeros((n, pad), bool)], 1)
+        images = images.astype(jnp.float32) / 127.5 - 1.0
+        if pad:
+            images = jnp.concatenate([images, jnp.zeros((n, pad, *images.shape[2:]), jnp.float32)], 1)
+        state = _normalize(obs["state"].astype(jnp.float32), s_lo, s_hi)
+        tokens, token_mask = jax.vmap(
+            lambda tid, s: inputs.device_prompt_tokens(heads[tid], head_lens[tid], s, max_len=cfg.max_token_len)
+        )(task_ids, state)
+        model_obs = Observation(images=images, image_mask=image_mask, tokens=tokens, token_mask=token_mask)
+        noise = jax.vmap(
+            lambda k: jax.random.normal(jax.random.fold_in(jax.random.wrap_key_data(k), t), (cfg.action_horizon, cfg.action_dim))
+        )(keys)
+        chunk = sample_actions(params, cfg, model_obs, None, method=method, num_steps=steps, noise=noise)
+        actions = _unnormalize(chunk[..., : stats_a.dim], a_lo, a_hi)
+        return jnp.clip(actions[:, :replan_steps, :7], -1.0, 1.0), pstate
+
+    return RolloutPolicy(replan_steps=replan_steps, init=init, act=act, name=f"{method} ({steps} steps)")
+
+
+# --------------------------------------------------------------------------------------
+# The rollout.
+
+
+def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False):
+    """jitted (task_ids (N,), inits, keys (N, 2)) -> success (N,) bool [, frames (T, N, S, S, 3)]."""
+    budgets = jnp.asarray([t.max_steps for t in suite.tasks], jnp.int32)
+    horizon = int(max(t.max_steps for t in suite.tasks))
+    replan = rpolicy.replan_steps
+
+    def rollout(task_ids, inits, keys):
+        states = jax.vmap(suite.reset)(task_ids, inits)
+        pstate = rpolicy.init(task_ids, states, keys)
+        n = task_ids.shape[0]
+        chunk = jnp.zeros((n, replan, 7), jnp.float32)
+        def body(carry, t):
+            states, pstate, chunk, success = carry
+
+            def replan_fn(operand):
+                st, ps = operand
+                return rpolicy.act(ps, st, task_ids, keys, t)
+
+            chunk, pstate = jax.lax.cond(t % replan == 0, replan_fn, lambda op: (chunk, op[1]), (states, pstate))
+            states = jax.vmap(suite.step)(states, chunk[:, t % replan])
+            ok = jax.vmap(suite.success)(states) & (t < budgets[task_ids])
+            success = success | ok
+            frame = jax.vmap(suite.render_cameras)(states)[:, 0] if record_frames else None
+            return (states, pstate, chunk, success), frame
+
+        init_carry = (states, pstate, chunk, jnp.zeros((n,), bool))
+        (_, _, _, success), frames = jax.lax.scan(body, init_carry, jnp.arange(horizon))
+        return (success, frames) if record_frames else success
+
+    return jax.jit(rollout)
+
+
+# --------------------------------------------------------------------------------------
+# Statistics and reports.
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score 95% interval of a binomial proportion."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def default_chunk_size(num_envs: int, model_config=None) -> int:
+    """Environments per compiled rollout: all of them on a big GPU, fewer on small memory."""
+    device = jax.devices()[0]
+    if device.platform == "cpu":
+        return min(num_envs, 64)
+    try:
+        limit = device.memory_stats()["bytes_limit"]
+    except Exception:  # noqa: BLE001 - not every backend reports memory
+        limit = 16 << 30
+    per_env = 64 << 20  # physics + renders, generous
+    if model_config is not None:
+        tokens = model_config.prefix_len + model_config.action_horizon
+        per_env += 24 * tokens * max(model_config.width, model_config.vit_width) * model_config.depth
+    return int(max(1, min(num_envs, 2 ** int(math.log2(max(1, 0.5 * limit / per_env))))))
+
+
+def evaluate_suite(suite, rpolicy: RolloutPolicy, *, episodes_per_task: int, seed: int, chunk_size: int,
+                   progress=None) -> dict:
+    """Runs every (task, initial state) pair; returns per-task successes and timing."""
+    num_tasks = len(suite.tasks)
+    inits = suite.all_init_states()
+    if episodes_per_task > inits["arm_qpos"].shape[1]:
+        raise ValueError(f"episodes_per_task={episodes_per_task} exceeds the {inits['arm_qpos'].shape[1]} fixed initial states")
+    task_ids = np.repeat(np.arange(num_tasks, dtype=np.int32), episodes_per_task)
+    flat = {k: v[:, :episodes_per_task].reshape(num_tasks * episodes_per_task, *v.shape[2:]) for k, v in inits.items()}
+    keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(seed), len(task_ids))))
+    rollout = make_rollout(suite, rpolicy)
+    successes = np.zeros(len(task_ids), bool)
+    start = time.perf_counter()
+    for lo in range(0, len(task_ids), chunk_size):
+        hi = min(lo + chunk_size, len(task_ids))
+        idx = np.arange(lo, lo + chunk_size) % len(task_ids)  # pad the last chunk: fixed shapes
+        out = rollout(jnp.asarray(task_ids[idx]), jax.tree.map(lambda x: jnp.asarray(x[idx]), flat), jnp.asarray(keys[idx]))
+        successes[lo:hi] = np.asarray(out)[: hi - lo]
+        if progress is not None:
+            progress.update(hi - lo)
+    seconds = time.perf_counter() - start
+    per_task = []
+    for t, info in enumerate(suite.tasks):
+        s = successes[task_ids == t]
+        lo_ci, hi_ci = wilson_interval(int(s.sum()), len(s))
+        per_task.append({"task": info.name, "instruction": info.instruction, "successes": int(s.sum()),
+                         "episodes": len(s), "rate": float(s.mean()), "ci95": [lo_ci, hi_ci]})
+    total = int(successes.sum())
+    lo_ci, hi_ci = wilson_interval(total, len(successes))
+    return {"suite": suite.name, "tasks": per_task, "successes": total, "episodes": len(successes),
+            "rate": total / len(successes), "ci95": [lo_ci, hi_ci], "seconds": seconds,
+            "episodes_per_s": len(successes) / max(seconds, 1e-9)}
+
+
+def format_table(results: list[dict]) -> str:
+    lines = [f"| suite | task | success | 95% CI |", "| --- | --- | --- | --- |"]
+    for r in results:
+        for t in r["tasks"]:
+            lines.append(f"| {r['suite']} | {t['instruction']} | {100 * t['rate']:.1f}% ({t['successes']}/{t['episodes']}) "
+                         f"| {100 * t['ci95'][0]:.1f}–{100 * t['ci95'][1]:.1f} |")
+        lines.append(f"| **{r['suite']}** | **all tasks** | **{100 * r['rate']:.1f}%** | "
+                     f"{100 * r['ci95'][0]:.1f}–{100 * r['ci95'][1]:.1f} |")
+    if len(results) > 1:
+        s, n = sum(r["successes"] for r in results), sum(r["episodes"] for r in results)
+        lo, hi = wilson_interval(s, n)
+        lines.append(f"| **overall** | | **{100 * s / n:.1f}%** | {100 * lo:.1f}–{100 * hi:.1f} |")
+    return "\n".join(lines)
+
+
+def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: int, seed: int) -> list[str]:
+    """The first ``count`` episodes (task 0.. in order, same keys as the evaluation) as GIFs."""
+    from PIL import Image  # noqa: PLC0415
+
+    num_tasks = len(suite.tasks)
+    inits = suite.all_init_states()
+    task_ids = np.arange(count, dtype=np.int32) % num_tasks
+    ep = np.arange(count) // num_tasks
+    flat = {k: v[task_ids, ep] for k, v in inits.items()}
+    keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(seed + 7919), count)))
+    success, frames = make_rollout(suite, rpolicy, record_frames=True)(
+        jnp.asarray(task_ids), jax.tree.map(jnp.asarray, flat), jnp.asarray(keys))
+    frames, success = np.asarray(frames), np.asarray(success)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i in range(count):
+        text = suite.tasks[task_ids[i]].instruction.replace(" ", "_")
+        path = out_dir / f"{suite.name}_{i:02d}_{'success' if success[i] else 'fail'}_{text}.gif"
+        imgs = [Image.fromarray(f).resize((f.shape[1] * 2, f.shape[0] * 2), Image.NEAREST) for f in frames[::2, i]]
+        imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=100, loop=0)
+        paths.append(str(path))
+    return paths
+
+
+def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None,
+                 use_ema=True, seed=0, videos=0, chunk_size=None, expert=False, out_dir=None) -> dict:
+    """Evaluates a checkpoint (or the scripted expert) on the tabletop suites and writes the
+    report (JSON + Markdown) to ``out_dir`` (default ``<run_dir>/eval``)."""
+    from tqdm import tqdm  # noqa: PLC0415
+
+    from driftjax.envs import make_suite  # noqa: PLC0415
+
+    names = SUITES if suites in ("all", None) else tuple(s.strip() for s in str(suites).split(","))
+    for n in names:
+        if n not in SUITES:
+            raise ValueError(f"unknown suite {n!r}; choose from {SUITES} or 'all'")
+    policy = None
+    if not expert:
+        from driftjax.runtime import load_policy  # noqa: PLC0415
+
+        policy = load_policy(run_dir, use_ema=use_ema)
+        image_size = policy.model_config.image_size
+    else:
+        image_size = 64
+    out_dir = pathlib.Path(out_dir or (pathlib.Path(run_dir) / "eval" if run_dir else "eval_expert"))
+    results = []
+    total = len(names) * 10 * episodes_per_task
+    with tqdm(total=total, desc="evaluate", unit="ep", dynamic_ncols=True) as bar:
+        for name in names:
+            suite = make_suite(name, image_size=image_size)
+            rpolicy = expert_policy(suite) if expert else vla_policy(policy, suite, replan_steps=replan_steps, num_steps=num_steps)
+            n_envs = len(suite.tasks) * episodes_per_task
+            chunk = chunk_size or default_chunk_size(n_envs, None if expert else policy.model_config)
+            r = evaluate_suite(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, chunk_size=chunk, progress=bar)
+            r.update(policy=rpolicy.name, chunk_size=chunk)
+            if videos:
+                r["videos"] = write_videos(suite, rpolicy, out_dir / "videos", videos, seed)
+            results.append(r)
+            bar.write(f"{name}: {100 * r['rate']:.1f}% ({r['successes']}/{r['episodes']}), {r['episodes_per_s']:.1f} episodes/s")
+    s, n = sum(r["successes"] for r in results), sum(r["episodes"] for r in results)
+    report = {
+        "checkpoint": str(run_dir) if run_dir else None,
+        "step": policy.step if policy else None,
+        "policy": results[0]["policy"],
+        "device": jax.devices()[0].device_kind,
+        "seed": seed, "replan_steps": replan_steps, "episodes_per_task": episodes_per_task,
+        "suites": results, "overall": {"successes": s, "episodes": n, "rate": s / n, "ci95": list(wilson_interval(s, n))},
+        "seconds": sum(r["seconds"] for r in results),
+    }
+    report["episodes_per_s"] = n / max(report["seconds"], 1e-9)
+    table = format_table(results)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tag = f"seed{seed}" + (f"_nfe{num_steps}" if num_steps else "")
+    (out_dir / f"results_{tag}.json").write_text(json.dumps(report, indent=2))
+    (out_dir / f"results_{tag}.md").write_text(
+        f"# Evaluation of {report['policy']}\n\ncheckpoint `{run_dir}` step {report['step']}, "
+        f"{episodes_per_task} episodes per task, replan every {replan_steps} steps, seed {seed}, "
+        f"{report['device']}, {report['seconds']:.1f} s ({report['episodes_per_s']:.1f} episodes/s)\n\n{table}\n")
+    print(table)
+    print(f"overall {100 * s / n:.1f}% over {n} episodes in {report['seconds']:.1f} s "
+          f"({report['episodes_per_s']:.1f} episodes/s); wrote {out_dir}")
+    return report
+
+
+def main(argv=None) -> int:
+    from driftjax.compile_cache import enable_compilation_cache  # noqa: PLC0415
+
+    ap = argparse.ArgumentParser(description="Batched MJX evaluation of a driftjax checkpoint.")
+    ap.add_argument("--checkpoint", help="a run directory written by driftjax.train")
+    ap.add_argument("--expert", action="store_true", help="evaluate the scripted demonstrators instead")
+    ap.add_argument("--suite", default="all", help="all | spatial | object | goal | long (comma-separated)")
+    ap.add_argument("--episodes-per-task", type=int, default=50)
+    ap.add_argument("--replan-steps", type=int, default=5)
+    ap.add_argument("--num-steps", type=int, default=None, help="flow integration steps (10: pi0.5, 1: pi0.5-1step)")
+    ap.add_argument("--videos", type=int, default=0, help="episodes per suite to save as GIF")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--chunk-size", type=int, default=None, help="environments per compiled rollout")
+    ap.add_argument("--no-ema", action="store_true")
+    ap.add_argument("--out", default=None, help="report directory (default RUN_DIR/eval)")
+    args = ap.parse_args(argv)
+    if not args.expert and not args.checkpoint:
+        ap.error("--checkpoint is required (or --expert)")
+    enable_compilation_cache()
+    evaluate_run(args.checkpoint, suites=args.suite, episodes_per_task=args.episodes_per_task,
+                 replan_steps=args.replan_steps, num_steps=args.num_steps, use_ema=not args.no_ema,
+                 seed=args.seed, videos=args.videos, chunk_size=args.chunk_size, expert=args.expert, out_dir=args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
