@@ -157,6 +157,16 @@ def test_training_style_checkpoint_with_value_suffix(tmp_path, source):
         interop.params_from_openpi(partial, CFG)
 
 
+def test_checkpoint_of_bf16_jax_arrays(tmp_path, source):
+    """Leaves saved as (sharded) jax.Arrays in bfloat16 restore to numpy and are upcast."""
+    bf16 = {k: jax.numpy.asarray(v, jax.numpy.bfloat16) for k, v in source.items()}
+    path = _save(tmp_path / "params", {"params": interop.unflatten(bf16)})
+    meta = json.loads((path / "_METADATA").read_text())["tree_metadata"]
+    assert {m["value_metadata"]["value_type"] for m in meta.values()} == {"jax.Array"}
+    got = interop.flatten(pretrained.load_openpi_params(path, CFG))
+    _assert_same_flat(got, {k: np.asarray(v, np.float32) for k, v in bf16.items()})
+
+
 def test_backbone_only_then_fresh_expert(ckpt, source):
     """DriftingVLA's recipe: backbone from the checkpoint, expert redrawn."""
     params = pretrained.load_openpi_params(ckpt, CFG, backbone_only=True)
@@ -326,3 +336,5 @@ def test_nothing_is_downloaded():
         pretrained.load_openpi_params("gs://openpi-assets/checkpoints/pi05_base/params", CFG)
     with pytest.raises(FileNotFoundError):
         pretrained.load_openpi_params("/nonexistent/pi05_base", CFG)
+    with pytest.raises(FileNotFoundError, match="PaliGemma"):
+        pretrained.load_openpi_params("/nonexistent/pt_224.npz", CFG, backbone_only=True)

@@ -160,6 +160,8 @@ def load_openpi_params(path, config: ModelConfig, *, backbone_only: bool = False
         ``backbone_only=False``.
     """
     local = _local(path)
+    if local.suffix in _NPZ_SUFFIXES and not local.exists():
+        raise FileNotFoundError(f"no PaliGemma checkpoint at {local}")
     if is_paligemma_file(local):
         if not backbone_only:
             raise ValueError(
