@@ -239,18 +239,21 @@ def run_child(script: str, spec: dict, timeout_s: float) -> dict:
 
 
 def child_main(spec_json: str, body) -> int:
-    """Child side: ``body(spec) -> dict``; OOM and other errors become results, not crashes."""
+    """Child side: ``body(spec, result) -> dict`` fills ``result`` as it goes; OOM and other
+    errors become results (with what was measured before them), not crashes."""
     spec = json.loads(spec_json)
     from driftjax.compile_cache import enable_compilation_cache
 
     enable_compilation_cache()
+    partial: dict = {}
     try:
-        result = body(spec)
+        result = body(spec, partial)
         result.setdefault("status", "ok")
     except Exception as err:  # noqa: BLE001 - reported to the parent
         import jax
 
         result = {
+            **partial,
             "status": "oom" if is_oom(err) else "error",
             "error": f"{type(err).__name__}: {str(err)[:1500]}",
             "memory": device_memory(jax.local_devices()[:1]),
@@ -290,8 +293,11 @@ def write_json(path: str, data: dict) -> None:
 # One configuration (child process).
 
 
-def measure(spec: dict) -> dict:
-    """One (preset, method, G, batch) on one device: compile, warm up, time, peak memory."""
+def measure(spec: dict, result: dict) -> dict:
+    """One (preset, method, G, batch) on one device: compile, warm up, time, peak memory.
+
+    Fills ``result`` as it goes (state bytes, compile time and XLA's memory estimate stay
+    in the record if the step then runs out of memory)."""
     import jax
 
     from driftjax import models, sharding, train
@@ -302,8 +308,8 @@ def measure(spec: dict) -> dict:
     mesh = sharding.make_mesh(1, devices=[device])
     with allow_one_sibling(spec["siblings"] if spec["method"] == "drift" else 2):
         parts = train.build_training(config, model_config, mesh)
-    result = {"state_bytes": state_bytes_per_device(parts.abstract_state),
-              "params": models.param_count(model_config, config.method)}
+    result["state_bytes"] = state_bytes_per_device(parts.abstract_state)
+    result["params"] = models.param_count(model_config, config.method)
     t0 = time.perf_counter()
     state = parts.init_state()
     jax.block_until_ready(state)
