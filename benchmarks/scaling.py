@@ -19,7 +19,9 @@ match the sharded runs' within a tolerance (float32: 1e-5 loss / 1e-4 leaves; bf
 1e-2 / 5e-2). If the reference does not fit one device, it falls back to the forward loss.
 
 Each configuration runs in a fresh subprocess (fresh peak-memory counter); the JSON is
-rewritten after each. Device counts above what exists are skipped with a note.
+rewritten after each, and running the same command again skips what is already in it
+(``--fresh`` starts over), so ``--budget-s`` can cut a long sweep into several calls.
+Device counts above what exists are skipped with a note.
 
 GPU (all cards of the host):
     python benchmarks/scaling.py --out results/scaling
@@ -182,17 +184,29 @@ def compare(run: dict, ref: dict, dtype: str) -> dict:
     return out
 
 
+def _efficiency_base(runs: list[dict], mode: str):
+    """The 1-device run; if that failed (e.g. OOM), the same mode's smallest device count."""
+    timed = [r for r in runs if r["mode"] != "reference" and r.get("status") == "ok" and "step" in r]
+    one = [r for r in timed if r["n"] == 1]
+    if one:
+        return one[0]
+    same = sorted((r for r in timed if r["mode"] == mode), key=lambda r: r["n"])
+    return same[0] if same else None
+
+
 def summarize(runs: list[dict]) -> list[dict]:
-    base = next((r for r in runs if r["n"] == 1 and r["mode"] != "reference" and r.get("status") == "ok"), None)
+    """Per timed run: samples/s, efficiency = (samples/s per device) / (the base's), memory."""
     rows = []
     for r in runs:
         if r["mode"] == "reference" or r.get("status") != "ok" or "step" not in r:
             continue
+        base = _efficiency_base(runs, r["mode"])
         mem = r.get("memory_per_device") or []
         peaks = [m["peak_bytes_in_use"] for m in mem if m and "peak_bytes_in_use" in m]
         row = {"key": r["key"], "mode": r["mode"], "n": r["n"], "global_batch": r["global_batch"],
                "step_median_s": r["step"]["median_s"], "samples_per_s": r["samples_per_s"],
-               "efficiency": r["samples_per_s"] / (r["n"] * base["samples_per_s"]) if base else None,
+               "efficiency": (r["samples_per_s"] / r["n"]) / (base["samples_per_s"] / base["n"]) if base else None,
+               "efficiency_base": base["key"] if base else None,
                "peak_bytes_max_device": max(peaks) if peaks else None,
                "state_bytes_per_device": r["state_bytes_per_device"]["total"],
                "xla_temp_bytes": (r.get("compiled_memory") or {}).get("temp_size_in_bytes"),
@@ -218,6 +232,11 @@ def fit_check(args, results, path, t_start) -> int:
     """pi05 full fine-tuning on ONE device at per-device batch 1..4: fits or OOM."""
     rows = results.setdefault("fit_check", [])
     for b in [int(x) for x in args.fit_batches.split(",")]:
+        mine = [row for row in rows if row["preset"] == args.preset and row["status"] in ("ok", "oom")]
+        if any(row["status"] == "oom" and row["per_device_batch"] <= b for row in mine):
+            break  # a smaller batch already did not fit
+        if any(row["per_device_batch"] == b for row in mine):
+            continue
         left = args.budget_s - (time.perf_counter() - t_start)
         if left < 30:
             results["notes"].append(f"fit check: budget exhausted before batch {b}")
@@ -264,6 +283,7 @@ def main(argv=None) -> int:
     ap.add_argument("--fit-batches", default="1,2,3,4")
     ap.add_argument("--budget-s", type=float, default=560.0, help="wall-clock budget of the whole run")
     ap.add_argument("--config-timeout-s", type=float, default=400.0)
+    ap.add_argument("--fresh", action="store_true", help="ignore results already in the output file")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -280,13 +300,24 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, "fit_check.json" if args.fit_check else "scaling.json")
     env = environment()
+    previous = None
+    if os.path.exists(path) and not args.fresh:
+        with open(path) as f:
+            previous = json.load(f)
+        if previous.get("settings", {}).get("preset") != args.preset or previous["settings"].get("dtype") != args.dtype \
+                or previous["settings"].get("per_device_batch") != args.per_device_batch:
+            ap.error(f"{path} holds another setting ({previous.get('settings')}); use --fresh or another --out")
     results = {"benchmark": "fit_check" if args.fit_check else "scaling", "environment": env,
                "settings": {"preset": args.preset, "dtype": args.dtype, "siblings": args.siblings,
                             "per_device_batch": args.per_device_batch, "min_shard_size": args.min_shard_size,
                             "steps": args.steps, "warmup": args.warmup, "remat": True, "param_dtype": "float32",
                             "base_config": "configs/libero.py"},
                "runs": [], "notes": []}
-    if env.get("backend") == "cpu":
+    if previous is not None:
+        results["runs"], results["notes"] = previous.get("runs", []), previous.get("notes", [])
+        results["fit_check"] = previous.get("fit_check", [])
+        print(f"continuing {path}: {len(results['runs'])} runs already there (--fresh starts over)")
+    if env.get("backend") == "cpu" and not results["notes"]:
         results["notes"].append("CPU host-platform devices: correctness and sharding layout, not speed")
     print(f"device={env.get('device')} x{env.get('device_count')} backend={env.get('backend')} preset={args.preset} "
           f"dtype={args.dtype} G={args.siblings} per-device batch={args.per_device_batch}", flush=True)
@@ -306,8 +337,13 @@ def main(argv=None) -> int:
         if not args.no_check:
             jobs.append(("reference", n))
         jobs += [(m, n) for m in modes]
-    refs: dict[int, dict] = {}
+    done = {r["key"]: r for r in results["runs"] if r.get("status") in ("ok", "oom", "skipped")}
+    refs: dict[int, dict] = {r["global_batch"] // args.per_device_batch: r for r in done.values()
+                             if r["mode"] == "reference"}
     for mode, n in jobs:
+        key = f"{mode}/n{n}" if mode != "reference" else f"reference/B{args.per_device_batch * n}"
+        if key in done:
+            continue
         left = args.budget_s - (time.perf_counter() - t_start)
         if left < 30:
             results["notes"].append(f"budget exhausted before {mode} n={n}; rerun with --devices to cover the rest")
@@ -316,7 +352,6 @@ def main(argv=None) -> int:
                 "per_device_batch": args.per_device_batch, "n": n if mode != "reference" else 1, "mode": mode,
                 "global_batch": args.per_device_batch * n, "steps": 0 if mode == "reference" else args.steps,
                 "warmup": args.warmup, "min_shard_size": args.min_shard_size}
-        key = f"{mode}/n{n}" if mode != "reference" else f"reference/B{args.per_device_batch * n}"
         print(f"{key} ...", end=" ", flush=True)
         r = run_child(__file__, spec, min(args.config_timeout_s, left))
         r.update(spec, key=key, n=n if mode != "reference" else 1)
