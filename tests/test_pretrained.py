@@ -301,7 +301,8 @@ def test_paligemma_unscanned_and_bf16_layouts(tmp_path, paligemma, source):
                 break
         else:
             unscanned[k] = v
-    assert "params/llm/layers/1/mlp/linear" in unscanned and "params/img/Transformer/encoderblock_2/LayerNorm_0/bias" in unscanned
+    assert "params/llm/layers/1/mlp/linear" in unscanned
+    assert "params/img/Transformer/encoderblock_2/LayerNorm_0/bias" in unscanned
     want = {k: v for k, v in source.items() if M.is_backbone_path(k)}
     got = interop.params_from_paligemma(unscanned, CFG)
     _assert_same_flat(interop.flatten(got), want)

@@ -61,7 +61,7 @@ class MappingError(ValueError):
     """A checkpoint does not match the mapping; every offending leaf is named.
 
     Attributes: ``missing`` (expected, absent), ``unexpected`` (present, not in the mapping),
-    ``mismatched`` (``path: got ..., want ...`` for shape or dtype).
+    ``mismatched`` (``"path: shape (..), want (..)"`` or ``"path: dtype .., want a float dtype"``).
     """
 
     def __init__(self, what: str, missing=(), unexpected=(), mismatched=(), hint: str = ""):
@@ -80,8 +80,9 @@ class MappingError(ValueError):
 # The table.
 
 
-def _dense(name: str, d_in: int, d_out: int, group: str, lead: tuple = ()) -> list:
-    return [(f"{name}/kernel", (*lead, d_in, d_out), group), (f"{name}/bias", (*lead, d_out), group)]
+def _dense(name: str, d_in: int, d_out: int, lead: tuple = ()) -> list:
+    """A (optionally layer-stacked) Dense layer's two rows: kernel (in, out), bias (out)."""
+    return [(f"{name}/kernel", (*lead, d_in, d_out)), (f"{name}/bias", (*lead, d_out))]
 
 
 def _vision_rows(c: ModelConfig) -> list:
@@ -99,10 +100,9 @@ def _vision_rows(c: ModelConfig) -> list:
     for proj in ("query", "key", "value"):
         rows += [(f"{mha}/{proj}/kernel", (lv, wv, nv, hv)), (f"{mha}/{proj}/bias", (lv, nv, hv))]
     rows += [(f"{mha}/out/kernel", (lv, nv, hv, wv)), (f"{mha}/out/bias", (lv, wv))]
-    rows += [(k, s) for k, s, _ in _dense(f"{blk}/MlpBlock_0/Dense_0", wv, fv, "", (lv,))]
-    rows += [(k, s) for k, s, _ in _dense(f"{blk}/MlpBlock_0/Dense_1", fv, wv, "", (lv,))]
+    rows += _dense(f"{blk}/MlpBlock_0/Dense_0", wv, fv, (lv,)) + _dense(f"{blk}/MlpBlock_0/Dense_1", fv, wv, (lv,))
     rows += [(f"{img}/Transformer/encoder_norm/scale", (wv,)), (f"{img}/Transformer/encoder_norm/bias", (wv,))]
-    rows += [(k, s) for k, s, _ in _dense(f"{img}/head", wv, c.width, "")]  # to the decoder width
+    rows += _dense(f"{img}/head", wv, c.width)  # to the decoder width
     return [(k, s, "vision") for k, s in rows]
 
 
@@ -121,8 +121,8 @@ def _decoder_rows(c: ModelConfig, expert: bool) -> list:
     ]
     if expert:  # adaRMS: Dense(cond) -> [scale, shift, gate]
         for norm in ("pre_attention_norm_1", "pre_ffw_norm_1"):
-            rows += [(key, shp) for key, shp, _ in _dense(f"{lay}/{norm}/Dense_0", d, 3 * d, "", (depth,))]
-        rows += [(key, shp) for key, shp, _ in _dense("PaliGemma/llm/final_norm_1/Dense_0", d, 3 * d, "")]
+            rows += _dense(f"{lay}/{norm}/Dense_0", d, 3 * d, (depth,))
+        rows += _dense("PaliGemma/llm/final_norm_1/Dense_0", d, 3 * d)
     else:
         rows += [
             ("PaliGemma/llm/embedder/input_embedding", (c.vocab_size, d)),
@@ -135,8 +135,9 @@ def _decoder_rows(c: ModelConfig, expert: bool) -> list:
 
 def _action_rows(c: ModelConfig) -> list:
     we, a = c.expert_width, c.action_dim
-    return (_dense("action_in_proj", a, we, "action") + _dense("action_out_proj", we, a, "action")
-            + _dense("time_mlp_in", we, we, "action") + _dense("time_mlp_out", we, we, "action"))
+    rows = _dense("action_in_proj", a, we) + _dense("action_out_proj", we, a)
+    rows += _dense("time_mlp_in", we, we) + _dense("time_mlp_out", we, we)
+    return [(k, s, "action") for k, s in rows]
 
 
 def _check_method(method: str):
@@ -158,7 +159,7 @@ def leaf_table(config: ModelConfig, *, method: str = "flow", groups: Iterable[st
     rows = _vision_rows(config) + _decoder_rows(config, False) + _decoder_rows(config, True) + _action_rows(config)
     if method in _EXTRA_MLP:
         name, we = _EXTRA_MLP[method], config.expert_width
-        rows += _dense(f"{name}_in", we, we, "extra") + _dense(f"{name}_out", we, we, "extra")
+        rows += [(k, s, "extra") for k, s in _dense(f"{name}_in", we, we) + _dense(f"{name}_out", we, we)]
     # Identity on names (driftjax adopted openpi's), spelled out so a rename is one edit here.
     table = {k: Leaf(openpi=k, driftjax=k, shape=tuple(int(x) for x in s), group=g) for k, s, g in rows if g in groups}
     return dict(sorted(table.items()))
