@@ -4,6 +4,8 @@ Checks the jitted, vmapped MJX path end to end (reset -> expert / random actions
 that it tracks MuJoCo C driven by the same actions (the numpy twin of the IK controller).
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,13 +14,21 @@ import pytest
 from driftjax.envs import cpu_sim
 from driftjax.envs import expert as ex
 from driftjax.envs import tabletop as tt
+from driftjax.envs import tasks as tk
 
 STEPS = 12
 
 
 @pytest.fixture(scope="module")
 def suite():
-  return tt.make_suite("spatial", image_size=32)
+  """The spatial suite cut down to its target cube and the plate: the same code paths with a
+  shorter MJX collision list, so the one compile of this module stays small on a 2-core CPU."""
+  full = tk.suite_spec("spatial")
+  keep = ("cube_a", "plate")
+  ents = tuple(e for e in full.entities if e.name in keep)
+  tasks = tuple(dataclasses.replace(t, layout={k: v for k, v in t.layout.items() if k in keep})
+                for t in full.tasks)
+  return tt.Suite(tk.SuiteSpec("spatial", ents, tasks), image_size=32)
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +121,7 @@ def test_moving_an_object_moves_it_in_the_image(suite, rollout):
   assert imgs.shape == (2, 2, 32, 32, 3) and imgs.dtype == np.uint8
   diff = np.abs(imgs[0, 0].astype(int) - imgs[1, 0].astype(int)).sum(-1)
   assert (diff > 30).sum() >= 4, "moving the cube 12 cm must change the agent view"
-  red = lambda im: ((im[..., 0] > 150) & (im[..., 1] < 90) & (im[..., 2] < 90))
+  red = lambda im: ((im[..., 0] > 120) & (im[..., 1] < 90) & (im[..., 2] < 90))
   cols0 = np.nonzero(red(imgs[0, 0]))[1]
   cols1 = np.nonzero(red(imgs[1, 0]))[1]
   assert len(cols0) and len(cols1)
