@@ -2,7 +2,7 @@
 
     python -m driftjax.train --config tabletop.py
 
-Generates the scripted demonstrations on first use (cached under data/tabletop-<size>px),
+Generates the scripted demonstrations on first use (cached under data/),
 trains, then evaluates in MJX and prints the success table. On a GPU: the `small` preset
 (224 px cameras), 50 demos per task; on a CPU: the `tiny` preset (32 px), a handful of
 demos per task and few steps, so the whole job finishes in minutes.
@@ -26,7 +26,7 @@ def get_config():
     c.model.action_horizon = 10
     c.model.max_token_len = 96  # byte tokens: instruction + discretized 8-d state
     c.drift.num_siblings = 8 if gpu else 4
-    c.data.path = "data/tabletop-224px" if gpu else "data/tabletop-32px"
+    c.data.path = ""  # "" -> data/tabletop-<suites>-<px>-<n>demos-s<seed>, generated once
     c.data.generate = True
     c.data.generate_suites = "all"
     c.data.generate_episodes_per_task = 50 if gpu else 4

@@ -23,7 +23,13 @@ from typing import Any
 import orbax.checkpoint as ocp
 
 # Config keys whose change makes a checkpoint incompatible with the run (shapes or meaning).
-STRUCTURAL_KEYS = ("model.preset", "model.action_horizon", "model.max_token_len", "method")
+STRUCTURAL_KEYS = (
+    "model.preset",
+    "model.action_horizon",
+    "model.max_token_len",
+    "model.image_size",
+    "method",
+)
 ITEMS = ("params", "train_state", "meta")
 PARAM_KEYS = ("params", "ema_params")
 

@@ -50,6 +50,8 @@ def model_config_from(config: ml_collections.ConfigDict) -> models.ModelConfig:
         overrides["dtype"] = config.model.dtype
     if config.model.max_token_len:
         overrides["max_token_len"] = config.model.max_token_len
+    if config.model.image_size:
+        overrides["image_size"] = config.model.image_size
     return models.get_preset(preset, **overrides)
 
 
@@ -69,8 +71,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise TrainingError(f"drift.geometry must be pdtd | chunk | step, got {config.drift.geometry!r}")
     if config.init.expert not in ("fresh", "keep"):
         raise TrainingError(f"init.expert must be fresh | keep, got {config.init.expert!r}")
-    if not config.data.path:
-        raise TrainingError("data.path is empty: give a LeRobot dataset directory")
+    if not config.data.path and not config.data.generate:
+        raise TrainingError("data.path is empty: give a LeRobot dataset directory (or set data.generate)")
     if config.train.steps < 1 or config.train.batch_size < 1:
         raise TrainingError("train.steps and train.batch_size must be positive")
 
@@ -239,13 +241,19 @@ class _SharedWriter:
         pass
 
 
+def default_demo_path(config, image_size: int) -> str:
+    """Where generated tabletop demos are cached: one directory per (suites, size, count)."""
+    suites = config.data.generate_suites.replace(",", "+")
+    return f"data/tabletop-{suites}-{image_size}px-{config.data.generate_episodes_per_task}demos-s{config.seed}"
+
+
 def prepare_data(config, image_size: int):
     """Generates the MJX tabletop demonstrations into ``data.path`` if asked and absent.
 
     All requested suites go into one dataset, written to a temporary directory and renamed
     when complete, so an interrupted generation never leaves a half dataset behind.
     """
-    path = pathlib.Path(config.data.path)
+    path = pathlib.Path(config.data.path or default_demo_path(config, image_size))
     if (path / "meta" / "info.json").is_file() or not config.data.generate:
         return path
     import shutil  # noqa: PLC0415

@@ -17,6 +17,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.dtype = ""  # "" keeps the preset's compute dtype; float32 | bfloat16
     c.model.action_horizon = 10  # H
     c.model.max_token_len = 0  # 0 keeps the preset's
+    c.model.image_size = 0  # camera resolution in px; 0 keeps the preset's
 
     c.drift = ml_collections.ConfigDict()
     c.drift.geometry = "pdtd"  # pdtd | chunk | step
