@@ -108,7 +108,6 @@ def test_mjx_tracks_mujoco_c_under_the_same_actions(suite, rollout):
 
 
 def test_moving_an_object_moves_it_in_the_image(suite, rollout):
-  pytest.importorskip("driftjax.envs.render")
   st = jax.tree.map(lambda x: x[0], rollout["st0"])
   d = st.data
   a = suite._qadr[0]  # cube_a's free joint
