@@ -3,10 +3,10 @@
     python -m driftjax.train --config tabletop.py
 
 Generates the scripted demonstrations on first use (cached under data/),
-trains, then (on a GPU) evaluates in MJX and prints the success table. On a GPU: the
-`small` preset (224 px cameras), 50 demos per task; on a CPU: the `tiny` preset (32 px), a
-handful of demos per task (MuJoCo C physics) and few steps, and no MJX evaluation (too
-slow on a CPU; run `python -m driftjax.evaluate --checkpoint RUN` on a GPU).
+trains, then evaluates on the suites and prints the success table. On a GPU: the `small`
+preset (224 px cameras), 50 demos per task, MJX evaluation of 50 episodes per task; on a
+CPU: the `tiny` preset (32 px), a handful of demos per task and few steps, and a short
+evaluation on MuJoCo C physics, so the whole job finishes in minutes.
 Every paper variant is a flag away: --config.method=flow | meanflow | snapflow,
 --config.drift.geometry=chunk | step, --config.init.from=RUN --config.init.expert=keep
 (Warm-start), --config.train.freeze_backbone=True (Expert-only).
@@ -39,8 +39,8 @@ def get_config():
     c.train.ema_decay = 0.999 if gpu else 0.95
     c.train.log_every = 50 if gpu else 25
     c.train.save_every = 2_000 if gpu else 100
-    # MJX rollouts of this scene compile and run far too slowly on a CPU (minutes per
-    # compile, under one control step per second); evaluate on a GPU.
-    c.eval.enabled = gpu
+    # On a CPU the evaluation steps MuJoCo C physics from the host (MJX is impractically
+    # slow there); on a GPU it is one jitted MJX scan per suite.
+    c.eval.enabled = True
     c.eval.episodes_per_task = 50 if gpu else 2
     return c

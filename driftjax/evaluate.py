@@ -41,6 +41,7 @@ class RolloutPolicy:
     init: Callable
     act: Callable
     name: str
+    chunk_from_obs: Callable | None = None  # (obs, task_ids, keys, t) -> (N, R, 7), for the C backend
 
 
 def expert_policy(suite) -> RolloutPolicy:
@@ -96,6 +97,10 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
 
     def act(pstate, states, task_ids, keys, t):
         obs = jax.vmap(suite.observe)(states)
+        return chunk_from_obs(obs, task_ids, keys, t), pstate
+
+    def chunk_from_obs(obs, task_ids, keys, t):
+        """{"image", "wrist_image": (N, S, S, 3) uint8, "state": (N, 8)} -> (N, R, 7) actions."""
         images = jnp.stack([obs[c] for c in cameras], axis=1)  # (N, C, S, S, 3) uint8
         n = images.shape[0]
         pad = cfg.num_cameras - images.shape[1]
@@ -113,9 +118,10 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
         )(keys)
         chunk = sample_actions(params, cfg, model_obs, None, method=method, num_steps=steps, noise=noise)
         actions = _unnormalize(chunk[..., : stats_a.dim], a_lo, a_hi)
-        return jnp.clip(actions[:, :replan_steps, :7], -1.0, 1.0), pstate
+        return jnp.clip(actions[:, :replan_steps, :7], -1.0, 1.0)
 
-    return RolloutPolicy(replan_steps=replan_steps, init=init, act=act, name=f"{method} ({steps} steps)")
+    return RolloutPolicy(replan_steps=replan_steps, init=init, act=act, name=f"{method} ({steps} steps)",
+                         chunk_from_obs=jax.jit(chunk_from_obs))
 
 
 # --------------------------------------------------------------------------------------
@@ -188,13 +194,7 @@ def default_chunk_size(num_envs: int, model_config=None) -> int:
 def evaluate_suite(suite, rpolicy: RolloutPolicy, *, episodes_per_task: int, seed: int, chunk_size: int,
                    progress=None) -> dict:
     """Runs every (task, initial state) pair; returns per-task successes and timing."""
-    num_tasks = len(suite.tasks)
-    inits = suite.all_init_states()
-    if episodes_per_task > inits["arm_qpos"].shape[1]:
-        raise ValueError(f"episodes_per_task={episodes_per_task} exceeds the {inits['arm_qpos'].shape[1]} fixed initial states")
-    task_ids = np.repeat(np.arange(num_tasks, dtype=np.int32), episodes_per_task)
-    flat = {k: v[:, :episodes_per_task].reshape(num_tasks * episodes_per_task, *v.shape[2:]) for k, v in inits.items()}
-    keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(seed), len(task_ids))))
+    task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
     rollout = make_rollout(suite, rpolicy)
     successes = np.zeros(len(task_ids), bool)
     start = time.perf_counter()
@@ -205,7 +205,70 @@ def evaluate_suite(suite, rpolicy: RolloutPolicy, *, episodes_per_task: int, see
         successes[lo:hi] = np.asarray(out)[: hi - lo]
         if progress is not None:
             progress.update(hi - lo)
-    seconds = time.perf_counter() - start
+    return summarize(suite, task_ids, successes, time.perf_counter() - start)
+
+
+def episode_table(suite, episodes_per_task: int, seed: int):
+    """Every (task, fixed initial state) pair: task_ids (N,), initial states, keys (N, 2)."""
+    num_tasks = len(suite.tasks)
+    inits = suite.all_init_states()
+    if episodes_per_task > inits["arm_qpos"].shape[1]:
+        raise ValueError(f"episodes_per_task={episodes_per_task} exceeds the {inits['arm_qpos'].shape[1]} fixed initial states")
+    task_ids = np.repeat(np.arange(num_tasks, dtype=np.int32), episodes_per_task)
+    flat = {k: v[:, :episodes_per_task].reshape(num_tasks * episodes_per_task, *v.shape[2:]) for k, v in inits.items()}
+    keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(seed), len(task_ids))))
+    return task_ids, flat, keys
+
+
+def evaluate_suite_c(suite, rpolicy: RolloutPolicy | None, *, episodes_per_task: int, seed: int,
+                     expert: bool = False, progress=None) -> dict:
+    """The same evaluation on MuJoCo C physics (for CPUs, where MJX is impractically slow).
+
+    The policy sees the same observations (JAX ray-cast cameras of the C state, the same
+    8-d state) and the same per-environment noise keys; physics is MuJoCo C, which matches
+    MJX up to collision details (see driftjax/envs/cpu_sim.py).
+    """
+    from driftjax.envs import cpu_sim, expert as ex  # noqa: PLC0415
+
+    task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
+    sim = cpu_sim.CBatch(suite, task_ids, flat)
+    tids = jnp.asarray(task_ids)
+    budgets = np.asarray([suite.tasks[t].max_steps for t in task_ids])
+    pred = jax.jit(jax.vmap(lambda pos, t: jnp.all(suite.predicates_from_pos(pos, t))))
+    if expert:
+        es = jax.vmap(lambda k, t: ex.expert_init(suite, k, t, None))(jax.random.wrap_key_data(jnp.asarray(keys)), tids)
+        act = jax.jit(jax.vmap(lambda e, p: ex.expert_act_privileged(suite, e, p)))
+        replan = 1
+    else:
+        render = cpu_sim.make_renderer(suite)
+        state_fn = jax.jit(jax.vmap(cpu_sim._state_from_priv))
+        replan = rpolicy.replan_steps
+    successes = np.zeros(len(task_ids), bool)
+    start = time.perf_counter()
+    chunk = None
+    for t in range(int(budgets.max())):
+        if t % replan == 0:
+            if expert:
+                a, es = act(es, sim.privileged())
+                chunk = np.asarray(a)[:, None]
+            else:
+                imgs = render(sim)
+                fingers = np.stack([d.qpos[7:9] for d in sim.datas])
+                obs = {"image": imgs[:, 0], "wrist_image": imgs[:, 1],
+                       "state": state_fn(sim.privileged(), fingers)}
+                chunk = np.asarray(rpolicy.chunk_from_obs(obs, tids, jnp.asarray(keys), t))
+        sim.step(chunk[:, t % replan])
+        ok = np.asarray(pred(jnp.asarray(sim.privileged()["pos"]), tids)) & (t < budgets)
+        successes |= ok
+        if successes.all():
+            break
+    if progress is not None:
+        progress.update(len(task_ids))
+    return summarize(suite, task_ids, successes, time.perf_counter() - start)
+
+
+def summarize(suite, task_ids, successes, seconds: float) -> dict:
+    """Per-task and per-suite success rates with Wilson intervals."""
     per_task = []
     for t, info in enumerate(suite.tasks):
         s = successes[task_ids == t]
@@ -259,13 +322,17 @@ def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: in
 
 
 def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None,
-                 use_ema=True, seed=0, videos=0, chunk_size=None, expert=False, out_dir=None) -> dict:
+                 use_ema=True, seed=0, videos=0, chunk_size=None, expert=False, out_dir=None,
+                 backend=None) -> dict:
     """Evaluates a checkpoint (or the scripted expert) on the tabletop suites and writes the
     report (JSON + Markdown) to ``out_dir`` (default ``<run_dir>/eval``)."""
     from tqdm import tqdm  # noqa: PLC0415
 
     from driftjax.envs import make_suite  # noqa: PLC0415
 
+    backend = backend or ("c" if jax.devices()[0].platform == "cpu" else "mjx")
+    if backend not in ("mjx", "c"):
+        raise ValueError(f"backend must be 'mjx' or 'c', got {backend!r}")
     names = SUITES if suites in ("all", None) else tuple(s.strip() for s in str(suites).split(","))
     for n in names:
         if n not in SUITES:
@@ -286,10 +353,16 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
             suite = make_suite(name, image_size=image_size)
             rpolicy = expert_policy(suite) if expert else vla_policy(policy, suite, replan_steps=replan_steps, num_steps=num_steps)
             n_envs = len(suite.tasks) * episodes_per_task
-            chunk = chunk_size or default_chunk_size(n_envs, None if expert else policy.model_config)
-            r = evaluate_suite(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, chunk_size=chunk, progress=bar)
-            r.update(policy=rpolicy.name, chunk_size=chunk)
-            if videos:
+            if backend == "c":
+                r = evaluate_suite_c(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, expert=expert,
+                                     progress=bar)
+                r.update(policy=rpolicy.name, backend="mujoco-c")
+            else:
+                chunk = chunk_size or default_chunk_size(n_envs, None if expert else policy.model_config)
+                r = evaluate_suite(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, chunk_size=chunk,
+                                   progress=bar)
+                r.update(policy=rpolicy.name, chunk_size=chunk, backend="mjx")
+            if videos and backend != "c":
                 r["videos"] = write_videos(suite, rpolicy, out_dir / "videos", videos, seed)
             results.append(r)
             bar.write(f"{name}: {100 * r['rate']:.1f}% ({r['successes']}/{r['episodes']}), {r['episodes_per_s']:.1f} episodes/s")
@@ -299,7 +372,7 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         "step": policy.step if policy else None,
         "policy": results[0]["policy"],
         "device": jax.devices()[0].device_kind,
-        "seed": seed, "replan_steps": replan_steps, "episodes_per_task": episodes_per_task,
+        "seed": seed, "replan_steps": replan_steps, "backend": backend, "episodes_per_task": episodes_per_task,
         "suites": results, "overall": {"successes": s, "episodes": n, "rate": s / n, "ci95": list(wilson_interval(s, n))},
         "seconds": sum(r["seconds"] for r in results),
     }
@@ -333,13 +406,16 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk-size", type=int, default=None, help="environments per compiled rollout")
     ap.add_argument("--no-ema", action="store_true")
     ap.add_argument("--out", default=None, help="report directory (default RUN_DIR/eval)")
+    ap.add_argument("--backend", choices=("mjx", "c"), default=None,
+                    help="physics: mjx (default on GPU) or MuJoCo C (default on CPU)")
     args = ap.parse_args(argv)
     if not args.expert and not args.checkpoint:
         ap.error("--checkpoint is required (or --expert)")
     enable_compilation_cache()
     evaluate_run(args.checkpoint, suites=args.suite, episodes_per_task=args.episodes_per_task,
                  replan_steps=args.replan_steps, num_steps=args.num_steps, use_ema=not args.no_ema,
-                 seed=args.seed, videos=args.videos, chunk_size=args.chunk_size, expert=args.expert, out_dir=args.out)
+                 seed=args.seed, videos=args.videos, chunk_size=args.chunk_size, expert=args.expert, out_dir=args.out,
+                 backend=args.backend)
     return 0
 
 

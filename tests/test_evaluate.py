@@ -35,3 +35,40 @@ def test_scripted_expert_scores_95_percent_through_the_evaluator(name):
     result = evaluate.evaluate_suite(suite, evaluate.expert_policy(suite), episodes_per_task=10, seed=0,
                                      chunk_size=100)
     assert result["rate"] >= 0.95, result["tasks"]
+
+
+def test_scripted_expert_through_the_evaluator_on_cpu(tmp_path):
+    """The evaluator itself is right: the demonstrators succeed through it (MuJoCo C physics
+    on the CPU; 3 fixed initial states per task of the spatial suite)."""
+    report = evaluate.evaluate_run(None, suites="spatial", episodes_per_task=3, expert=True, backend="c",
+                                   out_dir=tmp_path)
+    assert report["overall"]["rate"] >= 0.9, report["suites"][0]["tasks"]
+    assert (tmp_path / "results_seed0.json").is_file() and (tmp_path / "results_seed0.md").is_file()
+
+
+def test_a_trained_policy_evaluates_end_to_end_on_cpu(tmp_path):
+    """A tiny policy trained for 200 steps (on a synthetic LIBERO-named dataset) runs through
+    `python -m driftjax.evaluate`; the report is written and the evaluation is deterministic."""
+    import subprocess
+    import sys
+
+    from driftjax.data.synthetic import write_synthetic_dataset
+
+    data = write_synthetic_dataset(tmp_path / "data", lengths=(30, 25, 40, 20), image_size=32)
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "driftjax.train", "--config", "tiny", f"--config.data.path={data}",
+           f"--config.run_dir={run}", "--config.train.steps=200", "--config.train.save_every=200",
+           "--config.train.log_every=50", "--config.train.progress=False"]
+    assert subprocess.run(cmd, capture_output=True, timeout=900).returncode == 0
+    reports = []
+    for out in ("a", "b"):
+        result = subprocess.run([sys.executable, "-m", "driftjax.evaluate", "--checkpoint", str(run), "--suite", "spatial",
+                                 "--episodes-per-task", "1", "--out", str(tmp_path / out)],
+                                capture_output=True, text=True, timeout=900)
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert "overall" in result.stdout
+        import json
+
+        reports.append(json.loads((tmp_path / out / "results_seed0.json").read_text()))
+    assert reports[0]["suites"][0]["episodes"] == 10 and reports[0]["step"] == 200
+    assert [t["successes"] for t in reports[0]["suites"][0]["tasks"]] == [t["successes"] for t in reports[1]["suites"][0]["tasks"]]

@@ -158,3 +158,20 @@ def test_sharded_step_matches_single_device():
     result = _run([sys.executable, str(ROOT / "tests" / "sharded_step_check.py")], env=env)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert "sharded step matches" in result.stdout
+
+
+def test_libero_recipe_runs_a_few_steps_on_a_lerobot_dataset(dataset, tmp_path):
+    """configs/libero.py end to end on a LIBERO-named LeRobot dataset (the tabletop generator's
+    format), with the model shrunk to `tiny` so it runs on a CPU."""
+    run_dir = tmp_path / "libero"
+    result = _run([
+        sys.executable, "-m", "driftjax.train", "--config", "libero", f"--config.data.path={dataset}",
+        f"--config.run_dir={run_dir}", "--config.model.preset=tiny", "--config.model.dtype=float32",
+        "--config.model.max_token_len=96", "--config.train.steps=3", "--config.train.batch_size=4",
+        "--config.drift.num_siblings=2", "--config.train.fsdp=1", "--config.train.save_every=3",
+        "--config.train.log_every=1", "--config.train.progress=False",
+    ])
+    assert result.returncode == 0, result.stderr[-3000:]
+    meta = ckpt_lib.load_run_meta(run_dir)
+    assert meta["step"] == 3 and meta["config"]["name"] == "libero" and meta["method"] == "drift"
+    assert meta["cameras"] == ["image", "wrist_image"]
