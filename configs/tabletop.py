@@ -25,7 +25,7 @@ def get_config():
     c.model.preset = "small" if gpu else "tiny"
     c.model.dtype = "bfloat16" if gpu else "float32"
     c.model.action_horizon = 10
-    c.model.max_token_len = 96  # byte tokens: instruction + discretized 8-d state
+    c.model.max_token_len = 160  # byte tokens: the longest instruction + 8 state values is ~141
     c.drift.num_siblings = 8 if gpu else 4
     c.data.path = ""  # "" -> data/tabletop-<suites>-<px>-<n>demos-s<seed>, generated once
     c.data.generate = True
