@@ -20,7 +20,7 @@ import math
 import pathlib
 import sys
 import time
-from typing import Any, Callable
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -63,6 +63,7 @@ def expert_policy(suite) -> RolloutPolicy:
 def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None) -> RolloutPolicy:
     """A trained `LoadedPolicy` seeing what a robot would: two cameras, state, instruction."""
     from driftjax import inputs  # noqa: PLC0415
+    from driftjax.data import normalize, unnormalize  # noqa: PLC0415 (the loader's own transforms)
     from driftjax.models import Observation, sample_actions  # noqa: PLC0415
 
     cfg = policy.model_config
@@ -79,18 +80,8 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
     heads, head_lens = inputs.prompt_heads([t.instruction for t in suite.tasks], max_len=cfg.max_token_len)
     heads, head_lens = jnp.asarray(heads), jnp.asarray(head_lens)
     stats_s, stats_a = policy.norm_stats["state"], policy.norm_stats["actions"]
-    s_lo, s_hi = jnp.asarray(stats_s.q01), jnp.asarray(stats_s.q99)
-    a_lo, a_hi = jnp.asarray(stats_a.q01), jnp.asarray(stats_a.q99)
     steps = policy.default_num_steps() if num_steps is None else num_steps
     params, method = policy.params, policy.method
-
-    def _normalize(x, lo, hi):
-        rng = hi - lo
-        return jnp.where(rng > 1e-6, (x - lo) / jnp.where(rng > 1e-6, rng, 1.0) * 2.0 - 1.0, 0.0)
-
-    def _unnormalize(y, lo, hi):
-        rng = hi - lo
-        return jnp.where(rng > 1e-6, (y + 1.0) / 2.0 * rng + lo, lo)
 
     def init(task_ids, states, keys):
         return ()
@@ -108,7 +99,7 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
         images = images.astype(jnp.float32) / 127.5 - 1.0
         if pad:
             images = jnp.concatenate([images, jnp.zeros((n, pad, *images.shape[2:]), jnp.float32)], 1)
-        state = _normalize(obs["state"].astype(jnp.float32), s_lo, s_hi)
+        state = normalize(obs["state"], stats_s)
         tokens, token_mask = jax.vmap(
             lambda tid, s: inputs.device_prompt_tokens(heads[tid], head_lens[tid], s, max_len=cfg.max_token_len)
         )(task_ids, state)
@@ -117,7 +108,7 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
             lambda k: jax.random.normal(jax.random.fold_in(jax.random.wrap_key_data(k), t), (cfg.action_horizon, cfg.action_dim))
         )(keys)
         chunk = sample_actions(params, cfg, model_obs, None, method=method, num_steps=steps, noise=noise)
-        actions = _unnormalize(chunk[..., : stats_a.dim], a_lo, a_hi)
+        actions = unnormalize(chunk, stats_a)
         return jnp.clip(actions[:, :replan_steps, :7], -1.0, 1.0)
 
     return RolloutPolicy(replan_steps=replan_steps, init=init, act=act, name=f"{method} ({steps} steps)",
