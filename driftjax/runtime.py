@@ -43,6 +43,7 @@ class LoadedPolicy:
     state_dim: int
     num_cameras_trained: int
     cameras: tuple  # the dataset's camera names, in the model's camera order
+    tokenizer: object = None  # the training config's tokenizer (None: byte-level)
 
     def default_num_steps(self) -> int:
         """Integration steps: 1 for one-step heads, else the config's eval setting (10)."""
@@ -65,7 +66,8 @@ class LoadedPolicy:
         )
         imgs, mask = inputs.images_to_model(prepared["images"], prepared["image_mask"], self.model_config.num_cameras)
         tokens, token_mask = inputs.prompt_tokens(
-            prepared["prompt"], prepared["state"], prepared["state_mask"], max_len=self.model_config.max_token_len
+            prepared["prompt"], prepared["state"], prepared["state_mask"], max_len=self.model_config.max_token_len,
+            tokenizer=self.tokenizer,
         )
         return models.Observation(images=imgs, image_mask=mask, tokens=tokens, token_mask=token_mask)
 
@@ -117,4 +119,7 @@ def load_policy(run_dir, *, step: int | None = None, use_ema: bool = True, dtype
         state_dim=norm_stats["state"].dim,
         num_cameras_trained=int(meta.get("num_cameras", model_config.num_cameras)),
         cameras=tuple(meta.get("cameras", ("image", "wrist_image"))),
+        tokenizer=models.tokenizer.get_tokenizer(
+            meta["config"]["data"]["tokenizer"], meta["config"]["data"]["tokenizer_path"] or None
+        ),
     )
