@@ -57,43 +57,63 @@ def _observation(cfg: M.ModelConfig, key) -> M.Observation:
     )
 
 
-def bench_config(cfg: M.ModelConfig, *, iters: int, warmup: int, param_dtype: str) -> dict:
-    params = M.init_params(cfg, jax.random.key(0), method="drift")
-    if param_dtype != "float32":
-        # Serving weights: cast once, so each call reads half the bytes (compute dtype is
-        # unchanged; the model casts weights at use anyway).
-        params = jax.tree.map(lambda x: x.astype(param_dtype), params)
+# Timed heads: name -> (parameterization, integration steps). drift is one pass; the
+# others are K steps over the cached prefix (meanflow / snapflow jump with K = 1).
+METHODS = {
+    "drift": ("drift", 1),
+    "flow10": ("flow", 10),
+    "flow1": ("flow", 1),
+    "meanflow1": ("meanflow", 1),
+    "snapflow1": ("snapflow", 1),
+}
+DEFAULT_METHODS = ("drift", "flow10", "flow1")
+
+
+def bench_config(cfg: M.ModelConfig, *, iters: int, warmup: int, param_dtype: str,
+                 methods=DEFAULT_METHODS) -> dict:
+    """Median/min/mean ms per chunk at batch 1: the prefix pass, and per method its expert
+    share (over a cached prefix) and the end-to-end ``sample_actions`` call."""
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown methods {unknown}; choose from {sorted(METHODS)}")
     obs = _observation(cfg, jax.random.key(1))
     noise = jax.random.normal(jax.random.key(2), (1, cfg.action_horizon, cfg.action_dim))
     key = jax.random.key(3)
-
-    prefix = jax.jit(lambda p, o: M.encode_prefix(p, cfg, o))
-    cache = jax.block_until_ready(prefix(params, obs))
-    expert = {
-        "drift": jax.jit(lambda p, c, n: M.generate_chunk(p, cfg, c, n)),
-        "flow10": jax.jit(lambda p, c, n: M.sample_from_cache(p, cfg, c, n, method="flow", num_steps=10)),
-        "flow1": jax.jit(lambda p, c, n: M.sample_from_cache(p, cfg, c, n, method="flow", num_steps=1)),
-    }
-    e2e = {
-        "drift": lambda: M.sample_actions(params, cfg, obs, key, method="drift", num_steps=1),
-        "flow10": lambda: M.sample_actions(params, cfg, obs, key, method="flow", num_steps=10),
-        "flow1": lambda: M.sample_actions(params, cfg, obs, key, method="flow", num_steps=1),
-    }
-    out = {"prefix": _timeit(prefix, params, obs, iters=iters, warmup=warmup)}
-    for name in ("drift", "flow10", "flow1"):
+    out = {}
+    params_by_head = {}
+    for name in methods:
+        head, steps = METHODS[name]
+        # meanflow/snapflow carry an extra time MLP; the backbone is the same for all heads.
+        family = head if head in ("meanflow", "snapflow") else "drift"
+        if family not in params_by_head:
+            params = M.init_params(cfg, jax.random.key(0), method=head)
+            if param_dtype != "float32":
+                # Serving weights: cast once, so each call reads half the bytes (compute dtype
+                # is unchanged; the model casts weights at use anyway).
+                params = jax.tree.map(lambda x: x.astype(param_dtype), params)
+            params_by_head[family] = params
+        params = params_by_head[family]
+        if "prefix" not in out:
+            prefix = jax.jit(lambda p, o: M.encode_prefix(p, cfg, o))
+            out["prefix"] = _timeit(prefix, params, obs, iters=iters, warmup=warmup)
+        cache = jax.block_until_ready(prefix(params, obs))
+        expert = jax.jit(lambda p, c, n, h=head, k=steps: M.sample_from_cache(p, cfg, c, n, method=h, num_steps=k))
         out[name] = {
-            "expert": _timeit(expert[name], params, cache, noise, iters=iters, warmup=warmup),
-            "total": _timeit(e2e[name], iters=iters, warmup=warmup),
+            "nfe": steps,
+            "expert": _timeit(expert, params, cache, noise, iters=iters, warmup=warmup),
+            "total": _timeit(lambda p=params, h=head, k=steps: M.sample_actions(p, cfg, obs, key, method=h, num_steps=k),
+                             iters=iters, warmup=warmup),
         }
-    out["speedup_flow10_over_drift"] = out["flow10"]["total"]["median_ms"] / out["drift"]["total"]["median_ms"]
-    out["speedup_flow1_over_drift"] = out["flow1"]["total"]["median_ms"] / out["drift"]["total"]["median_ms"]
-    out["expert_speedup_flow10_over_drift"] = (
-        out["flow10"]["expert"]["median_ms"] / out["drift"]["expert"]["median_ms"]
-    )
-    counts = M.param_count(cfg, "drift")
-    out["params"] = counts
+    if "drift" in out:
+        for name in [m for m in methods if m != "drift"]:
+            out[f"speedup_{name}_over_drift"] = out[name]["total"]["median_ms"] / out["drift"]["total"]["median_ms"]
+        if "flow10" in out:
+            out["expert_speedup_flow10_over_drift"] = (
+                out["flow10"]["expert"]["median_ms"] / out["drift"]["expert"]["median_ms"]
+            )
+    out["params"] = M.param_count(cfg, "drift")
     out["prefix_len"] = cfg.prefix_len
-    del params, cache
+    del params_by_head
     return out
 
 
@@ -108,8 +128,11 @@ def main(argv=None):
     ap.add_argument("--image-size", type=int, default=224)
     ap.add_argument("--iters", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                    help=f"comma-separated heads to time, from {','.join(METHODS)}")
     ap.add_argument("--quick", action="store_true", help="CPU smoke test: tiny preset, float32, H=10, few iters")
     args = ap.parse_args(argv)
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if args.quick:
         args.presets, args.horizons, args.dtype, args.iters, args.warmup = "tiny", "10", "float32", 3, 1
         args.image_size = M.get_preset("tiny").image_size
@@ -129,7 +152,9 @@ def main(argv=None):
         "iters": args.iters,
         "runs": [],
     }
-    header = f"{'preset':8s} {'H':>3s} {'prefix':>8s} | {'drift exp':>9s} {'total':>8s} | {'flow10 exp':>10s} {'total':>8s} | {'flow1 exp':>9s} {'total':>8s} | {'speedup':>7s}"
+    header = f"{'preset':8s} {'H':>3s} {'prefix':>8s}" + "".join(f" | {m + ' exp':>14s} {'total':>8s}" for m in methods)
+    if "drift" in methods and "flow10" in methods:
+        header += f" | {'speedup':>7s}"
     print(f"device={results['device']} dtype={args.dtype} params={param_dtype} (median ms per chunk, batch 1)")
     print(header)
     print("-" * len(header))
@@ -138,16 +163,15 @@ def main(argv=None):
             cfg = M.get_preset(
                 preset, action_horizon=h, num_cameras=args.cameras, image_size=args.image_size, dtype=args.dtype
             )
-            r = bench_config(cfg, iters=args.iters, warmup=args.warmup, param_dtype=param_dtype)
+            r = bench_config(cfg, iters=args.iters, warmup=args.warmup, param_dtype=param_dtype, methods=methods)
             r.update(preset=preset, horizon=h)
             results["runs"].append(r)
             med = lambda d: d["median_ms"]  # noqa: E731
-            print(
-                f"{preset:8s} {h:3d} {med(r['prefix']):8.2f} | {med(r['drift']['expert']):9.2f} {med(r['drift']['total']):8.2f} | "
-                f"{med(r['flow10']['expert']):10.2f} {med(r['flow10']['total']):8.2f} | {med(r['flow1']['expert']):9.2f} "
-                f"{med(r['flow1']['total']):8.2f} | {r['speedup_flow10_over_drift']:6.2f}x",
-                flush=True,
-            )
+            line = f"{preset:8s} {h:3d} {med(r['prefix']):8.2f}"
+            line += "".join(f" | {med(r[m]['expert']):14.2f} {med(r[m]['total']):8.2f}" for m in methods)
+            if "speedup_flow10_over_drift" in r:
+                line += f" | {r['speedup_flow10_over_drift']:6.2f}x"
+            print(line, flush=True)
             with open(os.path.join(args.out, "latency.json"), "w") as f:
                 json.dump(results, f, indent=2)
     print(f"wrote {os.path.join(args.out, 'latency.json')}")
