@@ -219,31 +219,47 @@ def evaluate_suite_c(suite, rpolicy: RolloutPolicy | None, *, episodes_per_task:
     8-d state) and the same per-environment noise keys; physics is MuJoCo C, which matches
     MJX up to collision details (see driftjax/envs/cpu_sim.py).
     """
+    task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
+    start = time.perf_counter()
+    successes, _ = rollout_c(suite, rpolicy, task_ids, flat, keys, expert=expert)
+    if progress is not None:
+        progress.update(len(task_ids))
+    return summarize(suite, task_ids, successes, time.perf_counter() - start)
+
+
+def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: dict, keys: np.ndarray, *,
+              expert: bool = False, record_frames: bool = False):
+    """Episodes (N,) on MuJoCo C physics until all succeed or the longest budget ends.
+
+    Returns success (N,) bool and, with ``record_frames``, agent-view frames (T, N, S, S, 3)
+    uint8 (else None).
+    """
     from driftjax.envs import cpu_sim, expert as ex  # noqa: PLC0415
 
-    task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
     sim = cpu_sim.CBatch(suite, task_ids, flat)
     tids = jnp.asarray(task_ids)
     budgets = np.asarray([suite.tasks[t].max_steps for t in task_ids])
     pred = jax.jit(jax.vmap(lambda pos, t: jnp.all(suite.predicates_from_pos(pos, t))))
+    render = cpu_sim.make_renderer(suite) if (record_frames or not expert) else None
     if expert:
         es = jax.vmap(lambda k, t: ex.expert_init(suite, k, t, None))(jax.random.wrap_key_data(jnp.asarray(keys)), tids)
         act = jax.jit(jax.vmap(lambda e, p: ex.expert_act_privileged(suite, e, p)))
         replan = 1
     else:
-        render = cpu_sim.make_renderer(suite)
         state_fn = jax.jit(jax.vmap(cpu_sim._state_from_priv))
         replan = rpolicy.replan_steps
     successes = np.zeros(len(task_ids), bool)
-    start = time.perf_counter()
+    frames = []
     chunk = None
     for t in range(int(budgets.max())):
+        imgs = render(sim) if (record_frames or (not expert and t % replan == 0)) else None
+        if record_frames:
+            frames.append(np.asarray(imgs[:, 0]))
         if t % replan == 0:
             if expert:
                 a, es = act(es, sim.privileged())
                 chunk = np.asarray(a)[:, None]
             else:
-                imgs = render(sim)
                 fingers = np.stack([d.qpos[7:9] for d in sim.datas])
                 obs = {"image": imgs[:, 0], "wrist_image": imgs[:, 1],
                        "state": state_fn(sim.privileged(), fingers)}
@@ -253,9 +269,7 @@ def evaluate_suite_c(suite, rpolicy: RolloutPolicy | None, *, episodes_per_task:
         successes |= ok
         if successes.all():
             break
-    if progress is not None:
-        progress.update(len(task_ids))
-    return summarize(suite, task_ids, successes, time.perf_counter() - start)
+    return successes, (np.stack(frames) if record_frames else None)
 
 
 def summarize(suite, task_ids, successes, seconds: float) -> dict:
@@ -288,8 +302,10 @@ def format_table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: int, seed: int) -> list[str]:
-    """The first ``count`` episodes (task 0.. in order, same keys as the evaluation) as GIFs."""
+def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: int, seed: int,
+                 backend: str = "mjx", expert: bool = False) -> list[str]:
+    """The first ``count`` episodes (task 0.. in order) as GIFs of the agent-view camera,
+    named by suite, index, outcome and instruction. ``backend``: "mjx" or "c" physics."""
     from PIL import Image  # noqa: PLC0415
 
     num_tasks = len(suite.tasks)
@@ -298,15 +314,20 @@ def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: in
     ep = np.arange(count) // num_tasks
     flat = {k: v[task_ids, ep] for k, v in inits.items()}
     keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(seed + 7919), count)))
-    success, frames = make_rollout(suite, rpolicy, record_frames=True)(
-        jnp.asarray(task_ids), jax.tree.map(jnp.asarray, flat), jnp.asarray(keys))
+    if backend == "c":
+        success, frames = rollout_c(suite, rpolicy, task_ids, flat, keys, expert=expert, record_frames=True)
+    else:
+        success, frames = make_rollout(suite, rpolicy, record_frames=True)(
+            jnp.asarray(task_ids), jax.tree.map(jnp.asarray, flat), jnp.asarray(keys))
     frames, success = np.asarray(frames), np.asarray(success)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
+    scale = max(2, 256 // frames.shape[2])  # small renders are upscaled so a person can see them
     for i in range(count):
         text = suite.tasks[task_ids[i]].instruction.replace(" ", "_")
         path = out_dir / f"{suite.name}_{i:02d}_{'success' if success[i] else 'fail'}_{text}.gif"
-        imgs = [Image.fromarray(f).resize((f.shape[1] * 2, f.shape[0] * 2), Image.NEAREST) for f in frames[::2, i]]
+        imgs = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
+                for f in frames[::2, i]]
         imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=100, loop=0)
         paths.append(str(path))
     return paths
@@ -353,8 +374,9 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
                 r = evaluate_suite(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, chunk_size=chunk,
                                    progress=bar)
                 r.update(policy=rpolicy.name, chunk_size=chunk, backend="mjx")
-            if videos and backend != "c":
-                r["videos"] = write_videos(suite, rpolicy, out_dir / "videos", videos, seed)
+            if videos:
+                r["videos"] = write_videos(suite, rpolicy, out_dir / "videos", videos, seed, backend=backend,
+                                           expert=expert)
             results.append(r)
             bar.write(f"{name}: {100 * r['rate']:.1f}% ({r['successes']}/{r['episodes']}), {r['episodes_per_s']:.1f} episodes/s")
     s, n = sum(r["successes"] for r in results), sum(r["episodes"] for r in results)

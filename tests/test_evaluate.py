@@ -41,9 +41,17 @@ def test_scripted_expert_through_the_evaluator_on_cpu(tmp_path):
     """The evaluator itself is right: the demonstrators succeed through it (MuJoCo C physics
     on the CPU; 3 fixed initial states per task of the spatial suite)."""
     report = evaluate.evaluate_run(None, suites="spatial", episodes_per_task=3, expert=True, backend="c",
-                                   out_dir=tmp_path)
+                                   out_dir=tmp_path, videos=1)
     assert report["overall"]["rate"] >= 0.9, report["suites"][0]["tasks"]
     assert (tmp_path / "results_seed0.json").is_file() and (tmp_path / "results_seed0.md").is_file()
+    # --videos on the C backend: the episode's GIF, named by outcome and instruction.
+    from PIL import Image
+
+    (video,) = report["suites"][0]["videos"]
+    instruction = report["suites"][0]["tasks"][0]["instruction"]
+    assert video.endswith(f"spatial_00_success_{instruction.replace(' ', '_')}.gif")
+    with Image.open(video) as gif:
+        assert gif.n_frames > 10 and gif.size[0] >= 128
 
 
 def test_a_trained_policy_evaluates_end_to_end_on_cpu(tmp_path):

@@ -1,0 +1,609 @@
+"""The paper's comparisons (Tables I and III) on the MJX tabletop suites, every baseline.
+
+Trains and evaluates any subset of the grid
+
+    methods  drift-pdtd, drift-chunk, drift-step, flow (evaluated at 10 and 1 steps),
+             meanflow, snapflow,
+             post-fresh, warm-start, expert-only (post-trained from the flow run)
+    seeds    42, 43, 44
+
+under one fixed budget (a named set of config overrides: preset, image size, steps, batch,
+siblings, data, evaluation episodes; `BUDGETS`), and appends each finished cell's results
+to a JSONL file, so the grid fills up across several GPU sessions. `table` then assembles
+the Markdown tables (per suite and overall, mean ± sample std over seeds, NFE and latency
+columns) into docs/results.md and draws the bar chart.
+
+The post-training cells follow the paper (Sec. IV-A, V-D): the `flow` run of the same seed
+plays the flow-pretrained pi0.5, then
+  * post-fresh: fresh action expert, backbone and expert trained jointly (DriftingVLA's
+    recipe; the ablation table's reference row),
+  * warm-start: the flow expert kept and trained with the drifting objective,
+  * expert-only: fresh expert, backbone frozen.
+Every cell trains for the budget's steps, so a post-trained cell has seen twice the steps
+of a from-scratch one; the tables say so.
+
+    # GPU: fill what fits in ~9 minutes, 3 trainings at once on one card
+    python benchmarks/paper_table.py run --budget gpu --seeds 42 --jobs 3 --deadline-s 540 \\
+        --results docs/results/paper_grid.jsonl
+    # CPU smoke test of the whole pipeline (tiny model: numbers mean nothing)
+    python benchmarks/paper_table.py run --budget cpu --cells flow,drift-pdtd --seeds 42 \\
+        --results /tmp/grid.jsonl --runs-dir /tmp/grid
+    # tables + chart
+    python benchmarks/paper_table.py table --results docs/results/paper_grid.jsonl --budget gpu \\
+        --latency docs/results/latency_methods_h100.json --out docs/results.md
+
+Data: one demo dataset per budget (generated once, seed 0, shared by every cell and
+seed); only the training/evaluation seed varies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+DATA_SEED = 0  # the demo dataset is the same for every seed, as LIBERO's is
+SEEDS = (42, 43, 44)
+SUITES = ("spatial", "object", "goal", "long")
+
+
+# --------------------------------------------------------------------------------------
+# The grid.
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One line of a results table: a cell's checkpoint evaluated at one NFE."""
+
+    name: str
+    label: str
+    nfe: int
+    latency_key: str  # the method's entry in benchmarks/latency.py's JSON
+    num_steps: int | None = None  # passed to the evaluator (flow only)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One training run of the grid (per seed) and the rows its checkpoint yields."""
+
+    overrides: dict
+    rows: tuple[Row, ...]
+    parent: str | None = None  # a cell whose checkpoint this one starts from (same seed)
+
+
+def _drift_row(name, label):
+    return (Row(name, label, 1, "drift"),)
+
+
+CELLS: dict[str, Cell] = {
+    "flow": Cell(
+        {"method": "flow"},
+        (Row("flow-10", "pi0.5 (flow matching, 10 steps)", 10, "flow10", 10),
+         Row("flow-1", "pi0.5-1step (flow, 1 step)", 1, "flow1", 1)),
+    ),
+    "drift-pdtd": Cell({"method": "drift", "drift.geometry": "pdtd"}, _drift_row("drift-pdtd", "DriftingVLA (PDTD)")),
+    "drift-chunk": Cell({"method": "drift", "drift.geometry": "chunk"}, _drift_row("drift-chunk", "chunk-wise drifting")),
+    "drift-step": Cell({"method": "drift", "drift.geometry": "step"}, _drift_row("drift-step", "step-wise drifting")),
+    "meanflow": Cell({"method": "meanflow"}, (Row("meanflow", "MeanFlow (1 step)", 1, "meanflow1", 1),)),
+    "snapflow": Cell({"method": "snapflow"}, (Row("snapflow", "SnapFlow (1 step)", 1, "snapflow1", 1),)),
+    "post-fresh": Cell(
+        {"method": "drift", "drift.geometry": "pdtd", "init.expert": "fresh"},
+        _drift_row("post-fresh", "DriftingVLA from flow: fresh expert, joint update"), parent="flow"),
+    "warm-start": Cell(
+        {"method": "drift", "drift.geometry": "pdtd", "init.expert": "keep"},
+        _drift_row("warm-start", "Warm-start: flow expert kept"), parent="flow"),
+    "expert-only": Cell(
+        {"method": "drift", "drift.geometry": "pdtd", "init.expert": "fresh", "train.freeze_backbone": True},
+        _drift_row("expert-only", "Expert-only: fresh expert, backbone frozen"), parent="flow"),
+}
+
+# Paper Table I (methods, all from the same budget) and Table III (post-training ablation).
+MAIN_ROWS = ("flow-10", "flow-1", "meanflow", "snapflow", "drift-step", "drift-chunk", "drift-pdtd")
+ABLATION_ROWS = ("flow-1", "post-fresh", "warm-start", "expert-only")
+
+# A budget: overrides of configs/tabletop.py shared by every cell, and the evaluation size.
+BUDGETS: dict[str, dict] = {
+    # One GPU: `small` at 64 px, 20 demos per task (800 demos over 40 tasks).
+    "gpu": {
+        "overrides": {
+            "model.preset": "small", "model.image_size": 64, "model.dtype": "bfloat16",
+            "drift.num_siblings": 8,
+            "data.generate_suites": "all", "data.generate_episodes_per_task": 20,
+            "train.steps": 2000, "train.batch_size": 64, "train.lr": 3e-4, "train.warmup_steps": 100,
+            "train.end_lr_ratio": 0.05, "train.ema_decay": 0.995, "train.log_every": 100,
+            "train.save_every": 2000, "train.keep_last": 1,
+        },
+        "episodes_per_task": 10,
+    },
+    # What a 2-core CPU fills in about half an hour per seed: `tiny` at 32 px, 4 demos per
+    # task. Far too small to learn the tasks; it runs every cell end to end for real.
+    "cpu-grid": {
+        "overrides": {
+            "model.preset": "tiny", "model.image_size": 32, "model.dtype": "float32",
+            "drift.num_siblings": 4,
+            "data.generate_suites": "all", "data.generate_episodes_per_task": 4,
+            "train.steps": 1000, "train.batch_size": 16, "train.lr": 1e-3, "train.warmup_steps": 50,
+            "train.end_lr_ratio": 0.05, "train.ema_decay": 0.99, "train.log_every": 50,
+            "train.save_every": 1000, "train.keep_last": 1,
+        },
+        "episodes_per_task": 2,
+    },
+    # CPU smoke budget for the tests: every code path in a minute; rates mean nothing.
+    "cpu": {
+        "overrides": {
+            "model.preset": "tiny", "model.image_size": 32, "model.dtype": "float32",
+            "drift.num_siblings": 4,
+            "data.generate_suites": "spatial", "data.generate_episodes_per_task": 2,
+            "train.steps": 20, "train.batch_size": 8, "train.lr": 1e-3, "train.warmup_steps": 5,
+            "train.end_lr_ratio": 0.1, "train.ema_decay": 0.9, "train.log_every": 10,
+            "train.save_every": 20, "train.keep_last": 1,
+        },
+        "episodes_per_task": 1,
+        "suites": "spatial",
+    },
+}
+
+
+def budget_suites(budget: str) -> str:
+    return BUDGETS[budget].get("suites", "all")
+
+
+def cell_names(spec: str) -> list[str]:
+    names = list(CELLS) if spec == "all" else [c.strip() for c in spec.split(",") if c.strip()]
+    bad = [c for c in names if c not in CELLS]
+    if bad:
+        raise SystemExit(f"unknown cells {bad}; choose from {', '.join(CELLS)} or 'all'")
+    return names
+
+
+# --------------------------------------------------------------------------------------
+# Results file: one JSON object per (budget, cell, seed, row), appended.
+
+
+def read_results(path: pathlib.Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    records = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError as err:
+                raise SystemExit(f"{path}:{i}: not a JSON line ({err})") from err
+    return records
+
+
+def append_results(path: pathlib.Path, records: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        for r in records:
+            f.write(json.dumps(r) + "\n")
+
+
+def done_cells(records: list[dict], budget: str) -> set[tuple[str, int]]:
+    return {(r["cell"], r["seed"]) for r in records if r["budget"] == budget}
+
+
+# --------------------------------------------------------------------------------------
+# One cell (runs in its own process: a crash or OOM costs that cell only).
+
+
+def cell_config(budget: str, cell: str, seed: int, runs_dir: pathlib.Path):
+    from driftjax import configlib
+
+    config = configlib.load_config_file("tabletop")
+    for key, value in {**BUDGETS[budget]["overrides"], **CELLS[cell].overrides}.items():
+        configlib.apply_override(config, key, value if isinstance(value, str) else repr(value))
+    config.seed = seed
+    config.data.path = str(data_dir(runs_dir, budget))
+    config.data.generate = False  # generated once by the parent, before any cell starts
+    config.run_dir = str(run_dir(runs_dir, budget, cell, seed))
+    config.train.progress = False
+    config.eval.enabled = False
+    parent = CELLS[cell].parent
+    if parent:
+        config.init["from"] = str(run_dir(runs_dir, budget, parent, seed))
+    return config
+
+
+def data_dir(runs_dir: pathlib.Path, budget: str) -> pathlib.Path:
+    return runs_dir / f"data-{budget}"
+
+
+def run_dir(runs_dir: pathlib.Path, budget: str, cell: str, seed: int) -> pathlib.Path:
+    return runs_dir / f"{budget}-{cell}-s{seed}"
+
+
+def has_checkpoint(path: pathlib.Path) -> bool:
+    ckpts = path / "checkpoints"
+    return ckpts.is_dir() and any(p.name.isdigit() for p in ckpts.iterdir())
+
+
+def child_data(budget: str, runs_dir: pathlib.Path) -> None:
+    """Generates the budget's demo dataset (once; a no-op when present)."""
+    from driftjax.compile_cache import enable_compilation_cache
+    from driftjax.train import prepare_data
+
+    enable_compilation_cache()
+    config = cell_config(budget, "flow", DATA_SEED, runs_dir)
+    config.data.generate = True
+    prepare_data(config, config.model.image_size)
+
+
+def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_json: pathlib.Path) -> None:
+    """Trains one cell, evaluates its rows, writes their records to ``out_json``."""
+    import jax
+
+    from driftjax import evaluate
+    from driftjax.compile_cache import enable_compilation_cache
+    from driftjax.train import train
+
+    enable_compilation_cache()
+    config = cell_config(budget, cell, seed, runs_dir)
+    t0 = time.time()
+    summary = train(config)
+    train_s = time.time() - t0
+    records = []
+    for row in CELLS[cell].rows:
+        t1 = time.time()
+        report = evaluate.evaluate_run(
+            config.run_dir, suites=budget_suites(budget), episodes_per_task=BUDGETS[budget]["episodes_per_task"],
+            replan_steps=config.eval.replan_steps, num_steps=row.num_steps, use_ema=True, seed=seed,
+        )
+        records.append({
+            "budget": budget, "cell": cell, "row": row.name, "seed": seed, "nfe": row.nfe,
+            "device": jax.devices()[0].device_kind, "train_steps": int(config.train.steps),
+            "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - t1, 1),
+            "final_metrics": summary.get("metrics", {}),
+            "overall": report["overall"],
+            "suites": {s["suite"]: {k: s[k] for k in ("successes", "episodes", "rate", "ci95", "tasks") if k in s}
+                       for s in report["suites"]},
+            "budget_overrides": BUDGETS[budget]["overrides"], "cell_overrides": CELLS[cell].overrides,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        })
+    out_json.write_text(json.dumps(records))
+
+
+# --------------------------------------------------------------------------------------
+# The scheduler: runs cells as subprocesses, `jobs` at a time, parents before children.
+
+
+@dataclasses.dataclass
+class Job:
+    cell: str
+    seed: int
+    proc: subprocess.Popen
+    started: float
+    out_json: pathlib.Path
+    log: pathlib.Path
+
+
+def _child_env(jobs: int) -> dict:
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
+    if jobs > 1 and "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
+        # Several trainings share one card: give each an equal slice of JAX's pool.
+        env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / jobs:.3f}"
+    return env
+
+
+def _spawn(args_list: list[str], log: pathlib.Path, env: dict) -> subprocess.Popen:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    return subprocess.Popen([sys.executable, __file__, *args_list], stdout=log.open("w"), stderr=subprocess.STDOUT,
+                            env=env, cwd=ROOT)
+
+
+def _tail(path: pathlib.Path, n: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+def run_grid(args) -> int:
+    results_path = pathlib.Path(args.results)
+    runs_dir = pathlib.Path(args.runs_dir).resolve()
+    budget = args.budget
+    seeds = [int(s) for s in args.seeds.split(",")]
+    wanted = [(c, s) for s in seeds for c in cell_names(args.cells)]
+    done = done_cells(read_results(results_path), budget)
+    todo = [(c, s) for c, s in wanted if (c, s) not in done]
+    # A child cell needs its parent's checkpoint on this machine: retrain the parent (as a
+    # repeat run, recorded but not used by the tables) if it was recorded elsewhere.
+    for c, s in list(todo):
+        parent = CELLS[c].parent
+        if parent and (parent, s) not in todo and not has_checkpoint(run_dir(runs_dir, budget, parent, s)):
+            todo.insert(0, (parent, s))
+    # Parents first (others wait on them), then by seed, so a partial run completes seeds.
+    todo.sort(key=lambda cs: (cs[1], CELLS[cs[0]].parent is not None))
+    print(f"paper grid, budget {budget!r}: {len(wanted)} cells wanted, {len(wanted) - len(todo)} already in "
+          f"{results_path}, {len(todo)} to run, {args.jobs} at a time", flush=True)
+    if not todo:
+        return 0
+    t_start = time.time()
+    env = _child_env(args.jobs)
+    logs = runs_dir / "logs"
+
+    data_log = logs / f"data-{budget}.log"
+    print(f"[{0:5.0f}s] demo dataset {data_dir(runs_dir, budget)} (log {data_log})", flush=True)
+    proc = _spawn(["_data", "--budget", budget, "--runs-dir", str(runs_dir)], data_log, env)
+    if proc.wait() != 0:
+        print(f"dataset generation failed:\n{_tail(data_log)}", file=sys.stderr)
+        return 1
+    print(f"[{time.time() - t_start:5.0f}s] dataset ready", flush=True)
+
+    running: list[Job] = []
+    finished: set[tuple[str, int]] = set()
+    failed: set[tuple[str, int]] = set()
+    estimate = args.cell_estimate_s
+    while todo or running:
+        elapsed = time.time() - t_start
+        for job in list(running):
+            rc = job.proc.poll()
+            if rc is None:
+                if args.deadline_s and elapsed > args.deadline_s:
+                    job.proc.kill()
+                    job.proc.wait()
+                    running.remove(job)
+                    failed.add((job.cell, job.seed))
+                    print(f"[{elapsed:5.0f}s] killed {job.cell} s{job.seed} at the deadline (not recorded)", flush=True)
+                continue
+            running.remove(job)
+            took = time.time() - job.started
+            if rc == 0 and job.out_json.is_file():
+                records = json.loads(job.out_json.read_text())
+                if (job.cell, job.seed) in done:
+                    for r in records:
+                        r["repeat"] = True
+                append_results(results_path, records)
+                finished.add((job.cell, job.seed))
+                estimate = max(estimate, took) if args.cell_estimate_s else took
+                rates = ", ".join(f"{r['row']} {100 * r['overall']['rate']:.1f}%" for r in records)
+                print(f"[{elapsed:5.0f}s] done {job.cell} s{job.seed} in {took:.0f} s: {rates}", flush=True)
+            else:
+                failed.add((job.cell, job.seed))
+                print(f"[{elapsed:5.0f}s] FAILED {job.cell} s{job.seed} (rc {rc}); log {job.log}:\n{_tail(job.log)}",
+                      flush=True)
+        # Launch what is ready.
+        for c, s in list(todo):
+            if len(running) >= args.jobs:
+                break
+            parent = CELLS[c].parent
+            if parent:
+                if (parent, s) in failed:
+                    todo.remove((c, s))
+                    failed.add((c, s))
+                    print(f"skipping {c} s{s}: its parent {parent} failed", flush=True)
+                    continue
+                if not has_checkpoint(run_dir(runs_dir, budget, parent, s)) or any(
+                        (j.cell, j.seed) == (parent, s) for j in running):
+                    continue
+            if args.deadline_s and time.time() - t_start + estimate > args.deadline_s:
+                print(f"[{time.time() - t_start:5.0f}s] not starting {c} s{s}: it would not finish before the "
+                      f"deadline ({estimate:.0f} s per cell)", flush=True)
+                todo.remove((c, s))
+                continue
+            todo.remove((c, s))
+            rd = run_dir(runs_dir, budget, c, s)
+            if has_checkpoint(rd):  # a half-finished or repeated run: start clean
+                import shutil
+
+                shutil.rmtree(rd)
+            out_json = logs / f"{budget}-{c}-s{s}.json"
+            out_json.unlink(missing_ok=True)
+            log = logs / f"{budget}-{c}-s{s}.log"
+            job = Job(c, s, _spawn(["_cell", "--budget", budget, "--cell", c, "--seed", str(s), "--runs-dir",
+                                    str(runs_dir), "--out-json", str(out_json)], log, env), time.time(), out_json, log)
+            running.append(job)
+            print(f"[{time.time() - t_start:5.0f}s] started {c} s{s} (log {log})", flush=True)
+        if todo and not running and all(
+                CELLS[c].parent and not has_checkpoint(run_dir(runs_dir, budget, CELLS[c].parent, s)) for c, s in todo):
+            for c, s in todo:
+                print(f"cannot run {c} s{s}: no checkpoint of its parent {CELLS[c].parent}", flush=True)
+            break
+        time.sleep(2)
+    print(f"[{time.time() - t_start:5.0f}s] finished {len(finished)} cells, {len(failed)} failed or cut; results in "
+          f"{results_path}", flush=True)
+    return 0 if not failed else 1
+
+
+# --------------------------------------------------------------------------------------
+# Tables.
+
+
+def mean_std(values: list[float]) -> tuple[float, float | None]:
+    """Mean and sample standard deviation (None for a single value)."""
+    if not values:
+        raise ValueError("no values")
+    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else None)
+
+
+def fmt_pct(values: list[float]) -> str:
+    if not values:
+        return "—"
+    m, s = mean_std([100 * v for v in values])
+    return f"{m:.1f}" if s is None else f"{m:.1f} ± {s:.1f}"
+
+
+def aggregate(records: list[dict], budget: str) -> dict[str, dict]:
+    """Per row: seeds, and per suite/overall the list of success rates (one per seed).
+
+    The first record of a (row, seed) counts; repeats (a parent retrained on another
+    machine so its children could start) are ignored.
+    """
+    rows: dict[str, dict] = {}
+    seen = set()
+    for r in records:
+        if r["budget"] != budget or r.get("repeat") or (r["row"], r["seed"]) in seen:
+            continue
+        seen.add((r["row"], r["seed"]))
+        entry = rows.setdefault(r["row"], {"seeds": [], "nfe": r["nfe"], "overall": [], "devices": set(),
+                                           **{s: [] for s in SUITES}})
+        entry["seeds"].append(r["seed"])
+        entry["overall"].append(r["overall"]["rate"])
+        entry["devices"].add(r["device"])
+        for s in SUITES:
+            if s in r["suites"]:
+                entry[s].append(r["suites"][s]["rate"])
+    return rows
+
+
+def latency_ms(latency: dict | None, key: str) -> str:
+    """Median end-to-end chunk latency (ms) at batch 1 from benchmarks/latency.py's JSON."""
+    if not latency:
+        return "—"
+    for run in latency.get("runs", []):
+        if key in run:
+            return f"{run[key]['total']['median_ms']:.2f}"
+    return "—"
+
+
+def rows_by_name() -> dict[str, Row]:
+    return {row.name: row for cell in CELLS.values() for row in cell.rows}
+
+
+def markdown_table(agg: dict, names: tuple[str, ...], latency: dict | None) -> str:
+    by_name = rows_by_name()
+    head = "| method | NFE | latency (ms) | " + " | ".join(SUITES) + " | overall | seeds |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for name in names:
+        row = by_name[name]
+        e = agg.get(name)
+        if e is None:
+            lines.append(f"| {row.label} | {row.nfe} | {latency_ms(latency, row.latency_key)} | "
+                         + " | ".join("—" for _ in SUITES) + " | — | none yet |")
+            continue
+        lines.append(f"| {row.label} | {row.nfe} | {latency_ms(latency, row.latency_key)} | "
+                     + " | ".join(fmt_pct(e[s]) for s in SUITES)
+                     + f" | **{fmt_pct(e['overall'])}** | {','.join(map(str, sorted(e['seeds'])))} |")
+    return "\n".join(lines)
+
+
+def bar_chart(agg: dict, names: tuple[str, ...], path: pathlib.Path, title: str) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as err:
+        raise SystemExit("the chart needs matplotlib: pip install -e '.[bench]'") from err
+    by_name = rows_by_name()
+    present = [n for n in names if n in agg]
+    means = [100 * statistics.fmean(agg[n]["overall"]) for n in present]
+    stds = [100 * statistics.stdev(agg[n]["overall"]) if len(agg[n]["overall"]) > 1 else 0.0 for n in present]
+    fig, ax = plt.subplots(figsize=(max(4, 1.1 * len(present) + 1), 3.6), dpi=120)
+    colors = ["#d62728" if n.startswith(("drift-pdtd", "post-fresh")) else "#1f77b4" for n in present]
+    ax.bar(range(len(present)), means, yerr=stds, capsize=4, color=colors)
+    ax.set_xticks(range(len(present)), [by_name[n].label.split(" (")[0].split(":")[0] for n in present],
+                  rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("success rate, all suites (%)")
+    ax.set_title(title, fontsize=9)
+    ax.set_ylim(0, max([10.0] + [m + s + 5 for m, s in zip(means, stds)]))
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+BEGIN, END = "<!-- paper-table:begin -->", "<!-- paper-table:end -->"
+
+
+def make_tables(args) -> int:
+    records = read_results(pathlib.Path(args.results))
+    agg = aggregate(records, args.budget)
+    if not agg:
+        raise SystemExit(f"no results for budget {args.budget!r} in {args.results}")
+    latency = json.loads(pathlib.Path(args.latency).read_text()) if args.latency else None
+    out, chart = pathlib.Path(args.out), pathlib.Path(args.chart).resolve()
+    devices = sorted(set().union(*(e["devices"] for e in agg.values())))
+    b = BUDGETS[args.budget]
+    o = b["overrides"]
+    budget_line = (
+        f"Budget `{args.budget}`: preset `{o['model.preset']}`, {o['model.image_size']} px cameras, "
+        f"{o['data.generate_episodes_per_task']} demos per task ({o['data.generate_suites']} suites), "
+        f"{o['train.steps']} steps at batch {o['train.batch_size']}, G = {o['drift.num_siblings']}, lr {o['train.lr']}, "
+        f"{b['episodes_per_task']} evaluation episodes per task per seed. Trained and evaluated on: "
+        f"{', '.join(devices)}."
+    )
+    lat_line = ""
+    if latency:
+        lat_line = (f"Latency: median end-to-end chunk time at batch 1 (`benchmarks/latency.py`, "
+                    f"{latency.get('device')}, {latency.get('dtype')}, {latency.get('image_size')} px, "
+                    f"H = {latency['runs'][0].get('horizon')}).")
+    body = "\n\n".join([
+        budget_line,
+        "Success rate (%), mean ± sample std over seeds.",
+        "### Methods (paper Table I)",
+        markdown_table(agg, MAIN_ROWS, latency),
+        "### Post-training ablation (paper Table III); post-trained rows start from the flow run "
+        "of the same seed and train the same number of steps again",
+        markdown_table(agg, ABLATION_ROWS, latency),
+        lat_line,
+        f"![overall success per method]({os.path.relpath(chart, out.resolve().parent)})",
+    ])
+    bar_chart(agg, tuple(dict.fromkeys(MAIN_ROWS + ABLATION_ROWS)), chart, f"tabletop suites, budget {args.budget}")
+    text = out.read_text() if out.is_file() else "# Results\n\n" + BEGIN + "\n" + END + "\n"
+    if BEGIN not in text or END not in text:
+        text += f"\n{BEGIN}\n{END}\n"
+    pre, rest = text.split(BEGIN, 1)
+    _, post = rest.split(END, 1)
+    out.write_text(pre + BEGIN + "\n" + body + "\n" + END + post)
+    print(body)
+    print(f"wrote {out} and {chart}")
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="train and evaluate grid cells, appending to the results file")
+    r.add_argument("--budget", default="gpu", choices=sorted(BUDGETS))
+    r.add_argument("--cells", default="all", help=f"comma-separated, from {','.join(CELLS)}, or all")
+    r.add_argument("--seeds", default="42,43")
+    r.add_argument("--results", default="docs/results/paper_grid.jsonl")
+    r.add_argument("--runs-dir", default="runs/paper")
+    r.add_argument("--jobs", type=int, default=1, help="cells trained at once (they share the device)")
+    r.add_argument("--deadline-s", type=float, default=0.0,
+                   help="stop starting cells that would end after this many seconds, kill what runs past it")
+    r.add_argument("--cell-estimate-s", type=float, default=0.0,
+                   help="expected seconds per cell before one has finished (then the slowest seen)")
+    t = sub.add_parser("table", help="assemble docs/results.md tables and the chart")
+    t.add_argument("--results", default="docs/results/paper_grid.jsonl")
+    t.add_argument("--budget", default="gpu", choices=sorted(BUDGETS))
+    t.add_argument("--latency", default=None, help="latency.json from benchmarks/latency.py --methods ...")
+    t.add_argument("--out", default="docs/results.md")
+    t.add_argument("--chart", default="docs/images/paper_results.png", help="bar chart PNG path")
+    d = sub.add_parser("_data")
+    d.add_argument("--budget", required=True)
+    d.add_argument("--runs-dir", required=True)
+    c = sub.add_parser("_cell")
+    c.add_argument("--budget", required=True)
+    c.add_argument("--cell", required=True)
+    c.add_argument("--seed", type=int, required=True)
+    c.add_argument("--runs-dir", required=True)
+    c.add_argument("--out-json", required=True)
+    args = ap.parse_args(argv)
+    if args.command == "run":
+        if args.jobs < 1:
+            ap.error("--jobs must be >= 1")
+        return run_grid(args)
+    if args.command == "table":
+        return make_tables(args)
+    if args.command == "_data":
+        child_data(args.budget, pathlib.Path(args.runs_dir))
+        return 0
+    child_cell(args.budget, args.cell, args.seed, pathlib.Path(args.runs_dir), pathlib.Path(args.out_json))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

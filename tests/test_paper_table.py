@@ -1,0 +1,127 @@
+"""benchmarks/paper_table.py: grid cells, aggregation over seeds, and one real CPU run."""
+
+import importlib.util
+import json
+import pathlib
+import statistics
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks" / "paper_table.py"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("paper_table", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["paper_table"] = mod  # dataclasses look their module up while the class is built
+    spec.loader.exec_module(mod)
+    return mod
+
+
+pt = _load()
+
+
+def _record(row, seed, rates, budget="gpu", cell=None, **extra):
+    suites = {s: {"rate": r, "successes": round(10 * r), "episodes": 10} for s, r in zip(pt.SUITES, rates)}
+    overall = sum(rates) / len(rates)
+    return {"budget": budget, "cell": cell or row, "row": row, "seed": seed, "nfe": 1, "device": "cpu",
+            "suites": suites, "overall": {"rate": overall}, **extra}
+
+
+@pytest.mark.parametrize("cell", list(pt.CELLS))
+def test_every_cell_builds_a_valid_config(cell, tmp_path):
+    """Every (budget, cell) override names a real config key with the right type, and the
+    post-training cells start from the flow run of the same seed."""
+    from driftjax.train import validate
+
+    for budget in pt.BUDGETS:
+        config = pt.cell_config(budget, cell, 43, tmp_path)
+        validate(config)
+        assert config.seed == 43
+        assert config.run_dir == str(tmp_path / f"{budget}-{cell}-s43")
+        assert config.data.path == str(tmp_path / f"data-{budget}")  # one dataset for all seeds
+        assert config.train.steps == pt.BUDGETS[budget]["overrides"]["train.steps"]
+        assert config.model.preset == pt.BUDGETS[budget]["overrides"]["model.preset"]
+        parent = pt.CELLS[cell].parent
+        assert config.init["from"] == (str(tmp_path / f"{budget}-{parent}-s43") if parent else "")
+    c = pt.cell_config("gpu", cell, 42, tmp_path)
+    expected = {
+        "flow": ("flow", "fresh", False), "meanflow": ("meanflow", "fresh", False),
+        "snapflow": ("snapflow", "fresh", False), "warm-start": ("drift", "keep", False),
+        "expert-only": ("drift", "fresh", True),
+    }.get(cell, ("drift", "fresh", False))
+    assert (c.method, c.init.expert, c.train.freeze_backbone) == expected
+    if cell.startswith("drift-"):
+        assert c.drift.geometry == cell.split("-")[1]
+
+
+def test_unknown_cell_is_an_error():
+    with pytest.raises(SystemExit, match="unknown cells"):
+        pt.cell_names("flow,drift-pdtdd")
+
+
+def test_aggregate_mean_and_sample_std_over_seeds():
+    records = [
+        _record("drift-pdtd", 42, [0.5, 0.6, 0.7, 0.2]),
+        _record("drift-pdtd", 43, [0.7, 0.6, 0.5, 0.4]),
+        _record("drift-pdtd", 43, [0.0, 0.0, 0.0, 0.0], repeat=True),  # a retrained parent: ignored
+        _record("drift-pdtd", 44, [1.0, 1.0, 1.0, 1.0], budget="cpu"),  # another budget: ignored
+        _record("flow-10", 42, [0.3, 0.3, 0.3, 0.3]),
+    ]
+    agg = pt.aggregate(records, "gpu")
+    assert sorted(agg["drift-pdtd"]["seeds"]) == [42, 43]
+    assert agg["drift-pdtd"]["spatial"] == [0.5, 0.7]
+    want = [statistics.fmean([0.5, 0.6, 0.7, 0.2]), statistics.fmean([0.7, 0.6, 0.5, 0.4])]
+    assert agg["drift-pdtd"]["overall"] == pytest.approx(want)
+    assert pt.fmt_pct(agg["drift-pdtd"]["spatial"]) == f"60.0 ± {100 * statistics.stdev([0.5, 0.7]):.1f}"
+    assert pt.fmt_pct(agg["flow-10"]["goal"]) == "30.0"  # one seed: no std
+    table = pt.markdown_table(agg, pt.MAIN_ROWS, None)
+    lines = table.splitlines()
+    assert len(lines) == 2 + len(pt.MAIN_ROWS)
+    pdtd = next(line for line in lines if line.startswith("| DriftingVLA (PDTD)"))
+    assert "60.0 ± 14.1" in pdtd and "42,43" in pdtd
+    assert "none yet" in next(line for line in lines if line.startswith("| MeanFlow"))
+
+
+def test_latency_column_reads_benchmarks_latency_json():
+    latency = {"runs": [{"drift": {"total": {"median_ms": 1.234}}, "flow10": {"total": {"median_ms": 9.5}}}]}
+    assert pt.latency_ms(latency, "drift") == "1.23"
+    assert pt.latency_ms(latency, "flow10") == "9.50"
+    assert pt.latency_ms(latency, "snapflow1") == "—"
+    assert pt.latency_ms(None, "drift") == "—"
+
+
+def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
+    """A real run: demo data, the flow cell, a warm-start post-trained from it, their
+    evaluations appended to the results file; a second run skips what is done; the table
+    lands between its markers in the docs file with a chart."""
+    results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
+    cmd = [sys.executable, str(SCRIPT), "run", "--budget", "cpu", "--cells", "flow,warm-start", "--seeds", "42",
+           "--results", str(results), "--runs-dir", str(runs), "--jobs", "2"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    records = [json.loads(line) for line in results.read_text().splitlines()]
+    assert sorted(r["row"] for r in records) == ["flow-1", "flow-10", "warm-start"]
+    for r in records:
+        assert r["budget"] == "cpu" and r["seed"] == 42 and r["train_steps"] == 20
+        assert set(r["suites"]) == {"spatial"} and r["suites"]["spatial"]["episodes"] == 10
+        assert 0.0 <= r["overall"]["rate"] <= 1.0
+    assert {r["nfe"] for r in records if r["cell"] == "flow"} == {1, 10}
+    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "0 to run" in again.stdout
+    assert len(results.read_text().splitlines()) == 3
+
+    doc = tmp_path / "results.md"
+    doc.write_text(f"# Results\n\nintro stays\n\n{pt.BEGIN}\nold\n{pt.END}\n\nanalysis stays\n")
+    chart = tmp_path / "chart.png"
+    tab = subprocess.run([sys.executable, str(SCRIPT), "table", "--results", str(results), "--budget", "cpu",
+                          "--out", str(doc), "--chart", str(chart)], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert tab.returncode == 0, tab.stderr[-3000:]
+    text = doc.read_text()
+    assert "intro stays" in text and "analysis stays" in text and "\nold\n" not in text
+    assert "pi0.5 (flow matching, 10 steps)" in text and "Warm-start" in text
+    assert "](chart.png)" in text and chart.stat().st_size > 1000
