@@ -234,19 +234,17 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
     Returns success (N,) bool and, with ``record_frames``, agent-view frames (T, N, S, S, 3)
     uint8 (else None).
     """
-    from driftjax.envs import cpu_sim, expert as ex  # noqa: PLC0415
+    from driftjax.envs import cpu_sim  # noqa: PLC0415
 
     sim = cpu_sim.CBatch(suite, task_ids, flat)
-    tids = jnp.asarray(task_ids)
     budgets = np.asarray([suite.tasks[t].max_steps for t in task_ids])
-    pred = jax.jit(jax.vmap(lambda pos, t: jnp.all(suite.predicates_from_pos(pos, t))))
+    reached = cpu_sim.goal_reached_fn(suite)
     render = cpu_sim.make_renderer(suite) if (record_frames or not expert) else None
     if expert:
-        es = jax.vmap(lambda k, t: ex.expert_init(suite, k, t, None))(jax.random.wrap_key_data(jnp.asarray(keys)), tids)
-        act = jax.jit(jax.vmap(lambda e, p: ex.expert_act_privileged(suite, e, p)))
+        es, act = cpu_sim.expert_controller(suite, jax.random.wrap_key_data(jnp.asarray(keys)), task_ids)
         replan = 1
     else:
-        state_fn = jax.jit(jax.vmap(cpu_sim._state_from_priv))
+        proprio = cpu_sim.proprio_fn()
         replan = rpolicy.replan_steps
     successes = np.zeros(len(task_ids), bool)
     frames = []
@@ -260,13 +258,10 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
                 a, es = act(es, sim.privileged())
                 chunk = np.asarray(a)[:, None]
             else:
-                fingers = np.stack([d.qpos[7:9] for d in sim.datas])
-                obs = {"image": imgs[:, 0], "wrist_image": imgs[:, 1],
-                       "state": state_fn(sim.privileged(), fingers)}
-                chunk = np.asarray(rpolicy.chunk_from_obs(obs, tids, jnp.asarray(keys), t))
+                obs = {"image": imgs[:, 0], "wrist_image": imgs[:, 1], "state": proprio(sim)}
+                chunk = np.asarray(rpolicy.chunk_from_obs(obs, jnp.asarray(task_ids), jnp.asarray(keys), t))
         sim.step(chunk[:, t % replan])
-        ok = np.asarray(pred(jnp.asarray(sim.privileged()["pos"]), tids)) & (t < budgets)
-        successes |= ok
+        successes |= reached(sim, task_ids) & (t < budgets)
         if successes.all():
             break
     return successes, (np.stack(frames) if record_frames else None)

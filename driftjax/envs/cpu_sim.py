@@ -95,22 +95,39 @@ class CBatch:
     return np.array([np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all() for d in self.datas])
 
 
+def expert_controller(suite: tt.Suite, keys: jax.Array, task_ids: np.ndarray):
+  """The scripted experts of a batch: ``(state, act)`` with jitted
+  ``act(state, sim.privileged()) -> (actions (B, 7), state)``; ``keys``: (B,) typed keys."""
+  tids = jnp.asarray(task_ids, jnp.int32)
+  state = jax.vmap(lambda k, t: ex.expert_init(suite, k, t, None))(keys, tids)
+  return state, jax.jit(jax.vmap(lambda e, p: ex.expert_act_privileged(suite, e, p)))
+
+
+def goal_reached_fn(suite: tt.Suite):
+  """Jitted ``(sim: CBatch, task_ids (B,)) -> (B,) bool``: every goal predicate holds."""
+  pred = jax.jit(jax.vmap(lambda p, t: jnp.all(suite.predicates_from_pos(p, t))))
+  return lambda sim, task_ids: np.asarray(pred(jnp.asarray(sim.privileged()["pos"]), jnp.asarray(task_ids, jnp.int32)))
+
+
+def proprio_fn():
+  """``(sim: CBatch) -> (B, 8) float32`` state: eef position, axis-angle, finger openings."""
+  state = jax.jit(jax.vmap(_state_from_priv))
+  return lambda sim: np.asarray(state(sim.privileged(), np.stack([d.qpos[7:9] for d in sim.datas])))
+
+
 def expert_rollout_c(suite: tt.Suite, task_ids: np.ndarray, inits: dict, key: jax.Array,
                      num_steps: int | None = None):
   """Expert episodes on MuJoCo C. Returns (success (B,) bool, steps to success (B,), finite (B,))."""
   num_steps = num_steps or suite.max_steps
   b = len(task_ids)
   sim = CBatch(suite, task_ids, inits)
-  tids = jnp.asarray(task_ids, jnp.int32)
-  es = jax.vmap(lambda k, t: ex.expert_init(suite, k, t, None))(jax.random.split(key, b), tids)
-  act = jax.jit(jax.vmap(lambda e, p: ex.expert_act_privileged(suite, e, p)))
-  pred = jax.jit(jax.vmap(lambda p, t: jnp.all(suite.predicates_from_pos(p, t))))
+  es, act = expert_controller(suite, jax.random.split(key, b), task_ids)
+  reached = goal_reached_fn(suite)
   first = np.full(b, -1)
   for t in range(num_steps):
-    priv = sim.privileged()
-    a, es = act(es, priv)
+    a, es = act(es, sim.privileged())
     sim.step(np.asarray(a))
-    ok = np.asarray(pred(jnp.asarray(sim.privileged()["pos"]), tids))
+    ok = reached(sim, task_ids)
     first = np.where((first < 0) & ok, t + 1, first)
     if (first > 0).all():
       break
@@ -151,29 +168,22 @@ def expert_episodes_c(suite: tt.Suite, task_ids: np.ndarray, inits: dict, key: j
   num_steps = num_steps or suite.max_steps
   b = len(task_ids)
   sim = CBatch(suite, task_ids, inits)
-  tids = jnp.asarray(task_ids, jnp.int32)
-  es = jax.vmap(lambda k, t: ex.expert_init(suite, k, t, None))(jax.random.split(key, b), tids)
-  act = jax.jit(jax.vmap(lambda e, p: ex.expert_act_privileged(suite, e, p)))
-  pred = jax.jit(jax.vmap(lambda p, t: jnp.all(suite.predicates_from_pos(p, t))))
-  state_fn = jax.jit(jax.vmap(_state_from_priv))
+  es, act = expert_controller(suite, jax.random.split(key, b), task_ids)
+  reached, proprio = goal_reached_fn(suite), proprio_fn()
   render = make_renderer(suite) if images else None
   out = {k: [] for k in ("state", "actions", "success", "finite") + (("image", "wrist_image") if images else ())}
-  done = np.zeros(b, bool)
   for _ in range(num_steps):
-    priv = sim.privileged()
-    out["state"].append(np.asarray(state_fn(priv, np.stack([d.qpos[7:9] for d in sim.datas]))))
+    out["state"].append(proprio(sim))
     if images:
       imgs = render(sim)
       out["image"].append(imgs[:, 0])
       out["wrist_image"].append(imgs[:, 1])
-    a, es = act(es, priv)
+    a, es = act(es, sim.privileged())
     a = np.asarray(a)
     out["actions"].append(a)
     sim.step(a)
-    ok = np.asarray(pred(jnp.asarray(sim.privileged()["pos"]), tids))
-    out["success"].append(ok)
+    out["success"].append(reached(sim, task_ids))
     out["finite"].append(sim.finite())
-    done |= ok
   return {k: np.stack(v) for k, v in out.items()}
 
 
