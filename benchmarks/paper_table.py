@@ -117,9 +117,9 @@ BUDGETS: dict[str, dict] = {
             "model.preset": "small", "model.image_size": 64, "model.dtype": "bfloat16",
             "drift.num_siblings": 8,
             "data.generate_suites": "all", "data.generate_episodes_per_task": 20,
-            "train.steps": 2000, "train.batch_size": 64, "train.lr": 3e-4, "train.warmup_steps": 100,
+            "train.steps": 3000, "train.batch_size": 64, "train.lr": 3e-4, "train.warmup_steps": 100,
             "train.end_lr_ratio": 0.05, "train.ema_decay": 0.995, "train.log_every": 100,
-            "train.save_every": 2000, "train.keep_last": 1,
+            "train.save_every": 3000, "train.keep_last": 1,
         },
         "episodes_per_task": 10,
     },
@@ -238,8 +238,10 @@ def child_data(budget: str, runs_dir: pathlib.Path) -> None:
     prepare_data(config, config.model.image_size)
 
 
-def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_json: pathlib.Path) -> None:
-    """Trains one cell, evaluates its rows, writes their records to ``out_json``."""
+def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_json: pathlib.Path,
+               videos: int = 0) -> None:
+    """Trains one cell, evaluates its rows (``videos`` GIFs per suite of the first row, in
+    ``<run_dir>/eval/videos``), writes their records to ``out_json``."""
     import jax
 
     from driftjax import evaluate
@@ -257,6 +259,7 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
         report = evaluate.evaluate_run(
             config.run_dir, suites=budget_suites(budget), episodes_per_task=BUDGETS[budget]["episodes_per_task"],
             replan_steps=config.eval.replan_steps, num_steps=row.num_steps, use_ema=True, seed=seed,
+            videos=videos if row is CELLS[cell].rows[0] else 0,
         )
         records.append({
             "budget": budget, "cell": cell, "row": row.name, "seed": seed, "nfe": row.nfe,
@@ -268,6 +271,7 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
                        for s in report["suites"]},
             "budget_overrides": BUDGETS[budget]["overrides"], "cell_overrides": CELLS[cell].overrides,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "videos": [v for s in report["suites"] for v in s.get("videos", [])],
         })
     out_json.write_text(json.dumps(records))
 
@@ -401,8 +405,10 @@ def run_grid(args) -> int:
             out_json = logs / f"{budget}-{c}-s{s}.json"
             out_json.unlink(missing_ok=True)
             log = logs / f"{budget}-{c}-s{s}.log"
+            videos = args.videos if c in args.video_cells.split(",") and s == seeds[0] else 0
             job = Job(c, s, _spawn(["_cell", "--budget", budget, "--cell", c, "--seed", str(s), "--runs-dir",
-                                    str(runs_dir), "--out-json", str(out_json)], log, env), time.time(), out_json, log)
+                                    str(runs_dir), "--out-json", str(out_json), "--videos", str(videos)], log, env),
+                      time.time(), out_json, log)
             running.append(job)
             print(f"[{time.time() - t_start:5.0f}s] started {c} s{s} (log {log})", flush=True)
         if todo and not running and all(
@@ -574,6 +580,8 @@ def main(argv=None) -> int:
     r.add_argument("--jobs", type=int, default=1, help="cells trained at once (they share the device)")
     r.add_argument("--deadline-s", type=float, default=0.0,
                    help="stop starting cells that would end after this many seconds, kill what runs past it")
+    r.add_argument("--videos", type=int, default=0, help="GIFs per suite for --video-cells (first seed only)")
+    r.add_argument("--video-cells", default="drift-pdtd,flow", help="cells whose evaluation writes --videos")
     r.add_argument("--cell-estimate-s", type=float, default=0.0,
                    help="expected seconds per cell before one has finished (then the slowest seen)")
     t = sub.add_parser("table", help="assemble docs/results.md tables and the chart")
@@ -591,6 +599,7 @@ def main(argv=None) -> int:
     c.add_argument("--seed", type=int, required=True)
     c.add_argument("--runs-dir", required=True)
     c.add_argument("--out-json", required=True)
+    c.add_argument("--videos", type=int, default=0)
     args = ap.parse_args(argv)
     if args.command == "run":
         if args.jobs < 1:
@@ -601,7 +610,8 @@ def main(argv=None) -> int:
     if args.command == "_data":
         child_data(args.budget, pathlib.Path(args.runs_dir))
         return 0
-    child_cell(args.budget, args.cell, args.seed, pathlib.Path(args.runs_dir), pathlib.Path(args.out_json))
+    child_cell(args.budget, args.cell, args.seed, pathlib.Path(args.runs_dir), pathlib.Path(args.out_json),
+               videos=args.videos)
     return 0
 
 

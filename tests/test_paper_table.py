@@ -125,3 +125,13 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     assert "intro stays" in text and "analysis stays" in text and "\nold\n" not in text
     assert "pi0.5 (flow matching, 10 steps)" in text and "Warm-start" in text
     assert "](chart.png)" in text and chart.stat().st_size > 1000
+
+    # benchmarks/chunk_diagnostics.py on the trained flow checkpoint (its own training data).
+    diag = tmp_path / "diag.json"
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "chunk_diagnostics.py"), "--checkpoint",
+                          str(runs / "cpu-flow-s42"), "--batch", "8", "--siblings", "4", "--out", str(diag)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(diag.read_text())
+    assert result["method"] == "flow" and result["channels"][-1] == "grip" and len(result["pdtd_energy"]) == 7
+    assert all(v >= 0 for key in ("nearest_sibling", "sibling_spread", "unconditional") for v in result[key])

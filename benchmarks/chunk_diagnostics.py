@@ -1,0 +1,159 @@
+"""What a trained policy's action chunks look like against the demonstrations, per channel.
+
+For a checkpoint and its training data, draws a batch of conditions (frames with their
+demonstrated chunks), generates G chunks per condition over the prefix encoded once, and
+reports per action channel (normalized units, valid steps only):
+
+  * ``unconditional``: mean |demo - batch mean of demos|, what a policy that ignores the
+    observation scores at best with a single prediction;
+  * ``sibling_mean_error``: mean |mean over G of the chunks - demo|: is the policy's
+    average conditioned on what it sees?
+  * ``nearest_sibling``: mean over conditions of min over G of mean_h |chunk - demo|, and
+    ``nearest_other_demo``: the same with G demos of *other* conditions in place of the
+    chunks. A nearest sibling well below the nearest other demo means the generated set
+    covers the demonstrated mode; equal means the chunks are no better than demos drawn
+    at random;
+  * ``sibling_spread``: std over G (averaged): how diverse the siblings are;
+  * ``pdtd_energy``: the PDTD drift energy of the channel at each temperature (mean F^2
+    before normalization; zero when generated and demonstrated chunks agree in law).
+
+    python benchmarks/chunk_diagnostics.py --checkpoint RUN [--data DATASET] [--batch 64] [--siblings 16]
+
+Prints a table and writes ``<RUN>/diagnostics/chunk_diagnostics.json`` (or ``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+CHANNELS = ("dx", "dy", "dz", "dax", "day", "daz", "grip")
+
+
+def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndarray, dims: int,
+                     rng: np.random.Generator) -> dict[str, list[float]]:
+    """Per-channel statistics of generated (B, G, H, D) against demo (B, H, D) chunks.
+
+    Only the first ``dims`` channels and the valid steps (``step_mask`` (B, H)) count. The
+    "other demos" of condition i are G demos of conditions j != i drawn with ``rng``.
+    """
+    b, g = generated.shape[:2]
+    valid = step_mask.astype(bool)
+    # Padded steps may hold anything (even NaN): zero them before any arithmetic.
+    gen = np.where(valid[:, None, :, None], generated[..., :dims], 0.0)
+    dem = np.where(valid[:, :, None], demo[..., :dims], 0.0)
+    w = valid[..., None].astype(np.float64)  # (B, H, 1)
+    denom = np.maximum(w.sum(axis=(0, 1)), 1.0)  # (1,) broadcast over channels
+
+    def masked_mean(x):  # (B, H, D) -> (D,)
+        return (x * w).sum(axis=(0, 1)) / denom
+
+    batch_mean = masked_mean(dem)
+    unconditional = masked_mean(np.abs(dem - batch_mean))
+    sibling_mean_error = masked_mean(np.abs(gen.mean(axis=1) - dem))
+    sibling_spread = masked_mean(gen.std(axis=1))  # padded steps are 0 for every sibling
+    steps = np.maximum(step_mask.sum(axis=1), 1)[:, None]  # (B, 1)
+
+    def per_traj_error(cands):  # (B, G, H, D) -> (B, G, D): mean over valid h of |cand - demo|
+        return (np.abs(cands - dem[:, None]) * valid[:, None, :, None]).sum(axis=2) / steps[:, None]
+
+    others = np.stack([rng.choice(np.delete(np.arange(b), i), size=g, replace=g > b - 1) for i in range(b)])
+    nearest_sibling = per_traj_error(gen).min(axis=1).mean(axis=0)
+    nearest_other = per_traj_error(dem[others]).min(axis=1).mean(axis=0)
+    return {
+        "unconditional": unconditional.tolist(),
+        "sibling_mean_error": sibling_mean_error.tolist(),
+        "nearest_sibling": nearest_sibling.tolist(),
+        "nearest_other_demo": nearest_other.tolist(),
+        "sibling_spread": sibling_spread.tolist(),
+    }
+
+
+def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, siblings: int, seed: int) -> dict:
+    from driftjax import inputs, models
+    from driftjax.data import DataLoader, LeRobotDataset
+    from driftjax.drifting import pdtd_loss
+    from driftjax.runtime import load_policy
+
+    policy = load_policy(run_dir)
+    cfg = policy.model_config
+    if data is None:  # the run's own training data ("" means the generated tabletop default)
+        import ml_collections
+
+        from driftjax.train import default_demo_path
+
+        data = pathlib.Path(policy.config["data"]["path"]
+                            or default_demo_path(ml_collections.ConfigDict(policy.config), cfg.image_size))
+    loader = DataLoader(LeRobotDataset(data), batch_size=batch, horizon=cfg.action_horizon, seed=seed,
+                        image_size=cfg.image_size, norm_stats=policy.norm_stats, prefetch=0)
+    try:
+        raw = next(iter(loader))
+    finally:
+        loader.close()
+    mb = inputs.model_batch(raw, cfg, policy.tokenizer)
+    steps = policy.default_num_steps()
+
+    @jax.jit
+    def generate(params, obs, key):
+        cache = models.encode_prefix(params, cfg, obs)
+        noise = jax.random.normal(key, (siblings, obs.batch_size, cfg.action_horizon, cfg.action_dim))
+        sample = lambda n: models.sample_from_cache(params, cfg, cache, n, method=policy.method, num_steps=steps)
+        return jnp.swapaxes(jax.vmap(sample)(noise), 0, 1)  # (B, G, H, A)
+
+    generated = np.asarray(generate(policy.params, mb["obs"], jax.random.key(seed)))
+    demo, step_mask, dim_mask = np.asarray(mb["actions"]), np.asarray(mb["step_mask"]), np.asarray(mb["dim_mask"])
+    dims = int(dim_mask[0].sum())
+    stats = chunk_statistics(generated, demo, step_mask, dims, np.random.default_rng(seed))
+    _, metrics = pdtd_loss(jnp.asarray(generated), jnp.asarray(demo), jnp.asarray(dim_mask), jnp.asarray(step_mask),
+                           geometry="pdtd", temperatures=tuple(policy.config["drift"]["temperatures"]))
+    stats["pdtd_energy"] = np.asarray(metrics["drift_energy_per_group"])[:dims].tolist()  # (D, T)
+    return {"checkpoint": str(run_dir), "step": policy.step, "method": policy.method,
+            "geometry": policy.config["drift"]["geometry"] if policy.method == "drift" else None,
+            "num_steps": steps, "batch": batch, "siblings": siblings, "data": str(data),
+            "temperatures": list(policy.config["drift"]["temperatures"]),
+            "channels": list(CHANNELS[:dims]), **stats}
+
+
+def format_table(result: dict) -> str:
+    keys = ("unconditional", "sibling_mean_error", "nearest_sibling", "nearest_other_demo", "sibling_spread")
+    lines = ["| channel | " + " | ".join(keys) + " | pdtd energy (per rho) |", "|---" * (len(keys) + 2) + "|"]
+    for d, name in enumerate(result["channels"]):
+        energy = ", ".join(f"{e:.3g}" for e in result["pdtd_energy"][d])
+        lines.append(f"| {name} | " + " | ".join(f"{result[k][d]:.3f}" for k in keys) + f" | {energy} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="a driftjax run directory")
+    ap.add_argument("--data", default=None, help="dataset (default: the run's training data)")
+    ap.add_argument("--batch", type=int, default=64, help="conditions")
+    ap.add_argument("--siblings", type=int, default=16, help="chunks generated per condition")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="output JSON (default RUN/diagnostics/chunk_diagnostics.json)")
+    args = ap.parse_args(argv)
+    if args.batch < 2 or args.siblings < 1:
+        ap.error("--batch must be >= 2 and --siblings >= 1")
+    from driftjax.compile_cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    run = pathlib.Path(args.checkpoint)
+    result = diagnose(run, pathlib.Path(args.data) if args.data else None, args.batch, args.siblings, args.seed)
+    out = pathlib.Path(args.out or run / "diagnostics" / "chunk_diagnostics.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"{result['method']} {result['geometry'] or ''} step {result['step']} ({args.batch} conditions x "
+          f"{args.siblings} siblings, normalized units)")
+    print(format_table(result))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""benchmarks/chunk_diagnostics.py: the per-channel statistics behave as documented."""
+
+import importlib.util
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+SCRIPT = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "chunk_diagnostics.py"
+spec = importlib.util.spec_from_file_location("chunk_diagnostics", SCRIPT)
+cd = importlib.util.module_from_spec(spec)
+sys.modules["chunk_diagnostics"] = cd
+spec.loader.exec_module(cd)
+
+
+def _demo(rng, b=32, h=10, d=4):
+    # Conditions differ by a per-condition offset per channel (a conditional mode), at least
+    # 10 / (b - 1) apart, plus a little noise along the chunk.
+    offsets = np.stack([rng.permutation(np.linspace(-5, 5, b)) for _ in range(d)], axis=-1)
+    return offsets[:, None, :] + 0.01 * rng.normal(size=(b, h, d))
+
+
+def test_a_perfect_generator_hits_the_demo_and_a_blind_one_does_not():
+    rng = np.random.default_rng(0)
+    demo = _demo(rng)
+    mask = np.ones(demo.shape[:2], bool)
+    perfect = np.repeat(demo[:, None], 8, axis=1)
+    s = cd.chunk_statistics(perfect, demo, mask, 4, rng)
+    assert np.allclose(s["sibling_mean_error"], 0) and np.allclose(s["nearest_sibling"], 0)
+    assert np.allclose(s["sibling_spread"], 0)
+    assert all(o > 0.3 for o in s["nearest_other_demo"])  # other conditions' demos are far
+    # A generator that ignores the condition: samples of the marginal (other conditions' demos).
+    blind = demo[rng.integers(0, len(demo), size=(len(demo), 8))]
+    s = cd.chunk_statistics(blind, demo, mask, 4, rng)
+    assert np.allclose(s["nearest_sibling"], s["nearest_other_demo"], rtol=0.5)
+    assert all(e > 0.5 * u for e, u in zip(s["sibling_mean_error"], s["unconditional"]))
+
+
+def test_padded_steps_and_channels_do_not_count():
+    rng = np.random.default_rng(1)
+    demo = _demo(rng, d=6)
+    mask = np.ones(demo.shape[:2], bool)
+    mask[:, 6:] = False
+    gen = np.repeat(demo[:, None], 4, axis=1)
+    gen[:, :, 6:] = np.nan  # past the episode end: anything
+    gen[..., 4:] = 1e6  # channels beyond `dims`
+    s = cd.chunk_statistics(gen, demo, mask, 4, rng)
+    assert len(s["nearest_sibling"]) == 4
+    assert np.allclose(s["nearest_sibling"], 0) and np.allclose(s["sibling_mean_error"], 0)
+
+
+def test_unconditional_is_the_mean_absolute_deviation():
+    rng = np.random.default_rng(2)
+    demo = rng.normal(size=(50, 5, 2))
+    s = cd.chunk_statistics(np.repeat(demo[:, None], 2, 1), demo, np.ones((50, 5), bool), 2, rng)
+    want = np.abs(demo - demo.mean(axis=(0, 1))).mean(axis=(0, 1))
+    assert s["unconditional"] == pytest.approx(want.tolist())
