@@ -77,6 +77,7 @@ class Cell:
     overrides: dict
     rows: tuple[Row, ...]
     parent: str | None = None  # a cell whose checkpoint this one starts from (same seed)
+    trains: bool = True  # False: nothing to train (the random-action floor)
 
 
 def _drift_row(name, label):
@@ -84,6 +85,7 @@ def _drift_row(name, label):
 
 
 CELLS: dict[str, Cell] = {
+    "random": Cell({}, (Row("random", "random actions (floor)", 0, "none"),), trains=False),
     "flow": Cell(
         {"method": "flow"},
         (Row("flow-10", "pi0.5 (flow matching, 10 steps)", 10, "flow10", 10),
@@ -106,7 +108,7 @@ CELLS: dict[str, Cell] = {
 }
 
 # Paper Table I (methods, all from the same budget) and Table III (post-training ablation).
-MAIN_ROWS = ("flow-10", "flow-1", "meanflow", "snapflow", "drift-step", "drift-chunk", "drift-pdtd")
+MAIN_ROWS = ("random", "flow-10", "flow-1", "meanflow", "snapflow", "drift-step", "drift-chunk", "drift-pdtd")
 ABLATION_ROWS = ("flow-1", "post-fresh", "warm-start", "expert-only")
 
 # A budget: overrides of configs/tabletop.py shared by every cell, and the evaluation size.
@@ -251,19 +253,21 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
     enable_compilation_cache()
     config = cell_config(budget, cell, seed, runs_dir)
     t0 = time.time()
-    summary = train(config)
+    summary = train(config) if CELLS[cell].trains else {}
     train_s = time.time() - t0
     records = []
     for row in CELLS[cell].rows:
         t1 = time.time()
         report = evaluate.evaluate_run(
-            config.run_dir, suites=budget_suites(budget), episodes_per_task=BUDGETS[budget]["episodes_per_task"],
-            replan_steps=config.eval.replan_steps, num_steps=row.num_steps, use_ema=True, seed=seed,
-            videos=videos if row is CELLS[cell].rows[0] else 0,
+            config.run_dir if CELLS[cell].trains else None, suites=budget_suites(budget),
+            episodes_per_task=BUDGETS[budget]["episodes_per_task"], replan_steps=config.eval.replan_steps,
+            num_steps=row.num_steps, use_ema=True, seed=seed, videos=videos if row is CELLS[cell].rows[0] else 0,
+            random_actions=not CELLS[cell].trains, out_dir=pathlib.Path(config.run_dir) / "eval",
         )
         records.append({
             "budget": budget, "cell": cell, "row": row.name, "seed": seed, "nfe": row.nfe,
-            "device": jax.devices()[0].device_kind, "train_steps": int(config.train.steps),
+            "device": jax.devices()[0].device_kind,
+            "train_steps": int(config.train.steps) if CELLS[cell].trains else 0,
             "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - t1, 1),
             "final_metrics": summary.get("metrics", {}),
             "overall": report["overall"],

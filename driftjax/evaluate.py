@@ -60,6 +60,22 @@ def expert_policy(suite) -> RolloutPolicy:
     return RolloutPolicy(replan_steps=1, init=init, act=act, name="scripted expert")
 
 
+def random_policy(replan_steps: int = 5) -> RolloutPolicy:
+    """Uniform random actions in [-1, 1] (the floor a trained policy must clearly beat)."""
+
+    def chunk_from_obs(obs, task_ids, keys, t):
+        del obs
+        draw = lambda k: jax.random.uniform(jax.random.fold_in(jax.random.wrap_key_data(k), t), (replan_steps, 7),
+                                            minval=-1.0, maxval=1.0)
+        return jax.vmap(draw)(keys)
+
+    def act(pstate, states, task_ids, keys, t):
+        return chunk_from_obs(None, task_ids, keys, t), pstate
+
+    return RolloutPolicy(replan_steps=replan_steps, init=lambda task_ids, states, keys: (), act=act,
+                         name="random actions", chunk_from_obs=jax.jit(chunk_from_obs))
+
+
 def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None) -> RolloutPolicy:
     """A trained `LoadedPolicy` seeing what a robot would: two cameras, state, instruction."""
     from driftjax import inputs  # noqa: PLC0415
@@ -330,9 +346,12 @@ def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: in
 
 def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None,
                  use_ema=True, seed=0, videos=0, chunk_size=None, expert=False, out_dir=None,
-                 backend=None) -> dict:
-    """Evaluates a checkpoint (or the scripted expert) on the tabletop suites and writes the
-    report (JSON + Markdown) to ``out_dir`` (default ``<run_dir>/eval``)."""
+                 backend=None, random_actions=False) -> dict:
+    """Evaluates a checkpoint (or the scripted expert, or uniform random actions) on the
+    tabletop suites and writes the report (JSON + Markdown) to ``out_dir`` (default
+    ``<run_dir>/eval``)."""
+    if expert and random_actions:
+        raise ValueError("expert and random_actions are exclusive")
     from tqdm import tqdm  # noqa: PLC0415
 
     from driftjax.envs import make_suite  # noqa: PLC0415
@@ -345,27 +364,33 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         if n not in SUITES:
             raise ValueError(f"unknown suite {n!r}; choose from {SUITES} or 'all'")
     policy = None
-    if not expert:
+    if not (expert or random_actions):
         from driftjax.runtime import load_policy  # noqa: PLC0415
 
         policy = load_policy(run_dir, use_ema=use_ema)
         image_size = policy.model_config.image_size
     else:
-        image_size = 64
-    out_dir = pathlib.Path(out_dir or (pathlib.Path(run_dir) / "eval" if run_dir else "eval_expert"))
+        image_size = 64  # cameras are rendered but not looked at
+    default_out = "eval_expert" if expert else "eval_random"
+    out_dir = pathlib.Path(out_dir or (pathlib.Path(run_dir) / "eval" if run_dir else default_out))
     results = []
     total = len(names) * 10 * episodes_per_task
     with tqdm(total=total, desc="evaluate", unit="ep", dynamic_ncols=True) as bar:
         for name in names:
             suite = make_suite(name, image_size=image_size)
-            rpolicy = expert_policy(suite) if expert else vla_policy(policy, suite, replan_steps=replan_steps, num_steps=num_steps)
+            if expert:
+                rpolicy = expert_policy(suite)
+            elif random_actions:
+                rpolicy = random_policy(replan_steps)
+            else:
+                rpolicy = vla_policy(policy, suite, replan_steps=replan_steps, num_steps=num_steps)
             n_envs = len(suite.tasks) * episodes_per_task
             if backend == "c":
                 r = evaluate_suite_c(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, expert=expert,
                                      progress=bar)
                 r.update(policy=rpolicy.name, backend="mujoco-c")
             else:
-                chunk = chunk_size or default_chunk_size(n_envs, None if expert else policy.model_config)
+                chunk = chunk_size or default_chunk_size(n_envs, None if policy is None else policy.model_config)
                 r = evaluate_suite(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, chunk_size=chunk,
                                    progress=bar)
                 r.update(policy=rpolicy.name, chunk_size=chunk, backend="mjx")
@@ -405,6 +430,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Batched MJX evaluation of a driftjax checkpoint.")
     ap.add_argument("--checkpoint", help="a run directory written by driftjax.train")
     ap.add_argument("--expert", action="store_true", help="evaluate the scripted demonstrators instead")
+    ap.add_argument("--random", action="store_true", help="evaluate uniform random actions instead (the floor)")
     ap.add_argument("--suite", default="all", help="all | spatial | object | goal | long (comma-separated)")
     ap.add_argument("--episodes-per-task", type=int, default=50)
     ap.add_argument("--replan-steps", type=int, default=5)
@@ -417,13 +443,15 @@ def main(argv=None) -> int:
     ap.add_argument("--backend", choices=("mjx", "c"), default=None,
                     help="physics: mjx (default on GPU) or MuJoCo C (default on CPU)")
     args = ap.parse_args(argv)
-    if not args.expert and not args.checkpoint:
-        ap.error("--checkpoint is required (or --expert)")
+    if args.expert and args.random:
+        ap.error("--expert and --random are exclusive")
+    if not (args.expert or args.random) and not args.checkpoint:
+        ap.error("--checkpoint is required (or --expert / --random)")
     enable_compilation_cache()
     evaluate_run(args.checkpoint, suites=args.suite, episodes_per_task=args.episodes_per_task,
                  replan_steps=args.replan_steps, num_steps=args.num_steps, use_ema=not args.no_ema,
                  seed=args.seed, videos=args.videos, chunk_size=args.chunk_size, expert=args.expert, out_dir=args.out,
-                 backend=args.backend)
+                 backend=args.backend, random_actions=args.random)
     return 0
 
 

@@ -80,3 +80,14 @@ def test_a_trained_policy_evaluates_end_to_end_on_cpu(tmp_path):
         reports.append(json.loads((tmp_path / out / "results_seed0.json").read_text()))
     assert reports[0]["suites"][0]["episodes"] == 10 and reports[0]["step"] == 200
     assert [t["successes"] for t in reports[0]["suites"][0]["tasks"]] == [t["successes"] for t in reports[1]["suites"][0]["tasks"]]
+
+
+def test_random_actions_score_near_zero_through_the_evaluator(tmp_path):
+    """The floor a trained policy must beat: uniform random actions rarely meet a goal (and
+    a predicate that is always true would show up here)."""
+    report = evaluate.evaluate_run(None, suites="spatial", episodes_per_task=2, random_actions=True, backend="c",
+                                   out_dir=tmp_path)
+    assert report["policy"] == "random actions" and report["overall"]["episodes"] == 20
+    assert report["overall"]["rate"] <= 0.1, report["suites"][0]["tasks"]
+    with pytest.raises(ValueError, match="exclusive"):
+        evaluate.evaluate_run(None, expert=True, random_actions=True)
