@@ -117,7 +117,7 @@ def make_train_step(loss_fn, tx, schedule, ema_decay: float):
         ema = jax.tree.map(lambda e, p: ema_decay * e + (1.0 - ema_decay) * p, state["ema_params"], params)
         metrics = dict(metrics)
         metrics["loss"] = loss
-        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["grad_norm"] = optax.tree_utils.tree_norm(grads)
         metrics["lr"] = schedule(state["step"])
         new_state = {
             "step": state["step"] + 1,
