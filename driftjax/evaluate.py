@@ -207,12 +207,30 @@ def evaluate_suite(suite, rpolicy: RolloutPolicy, *, episodes_per_task: int, see
     start = time.perf_counter()
     for lo in range(0, len(task_ids), chunk_size):
         hi = min(lo + chunk_size, len(task_ids))
-        idx = np.arange(lo, lo + chunk_size) % len(task_ids)  # pad the last chunk: fixed shapes
-        out = rollout(jnp.asarray(task_ids[idx]), jax.tree.map(lambda x: jnp.asarray(x[idx]), flat), jnp.asarray(keys[idx]))
+        out = rollout(*_chunk_args(task_ids, flat, keys, lo, chunk_size))
         successes[lo:hi] = np.asarray(out)[: hi - lo]
         if progress is not None:
             progress.update(hi - lo)
     return summarize(suite, task_ids, successes, time.perf_counter() - start)
+
+
+def _chunk_args(task_ids, flat, keys, lo: int, chunk_size: int):
+    """The rollout's arguments for environments lo .. lo + chunk_size (wrapping around, so
+    the last chunk is padded to the same shapes and no second program is compiled)."""
+    idx = np.arange(lo, lo + chunk_size) % len(task_ids)
+    return jnp.asarray(task_ids[idx]), jax.tree.map(lambda x: jnp.asarray(x[idx]), flat), jnp.asarray(keys[idx])
+
+
+def warm_rollouts(suites_and_policies, *, episodes_per_task: int, seed: int, chunk_sizes) -> int:
+    """Compiles every suite's rollout side by side into the persistent cache, so the
+    per-suite evaluations that follow load them instead of compiling one after another."""
+    from driftjax.compile_cache import warm_in_parallel  # noqa: PLC0415
+
+    jobs = []
+    for (suite, rpolicy), chunk in zip(suites_and_policies, chunk_sizes):
+        task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
+        jobs.append((make_rollout(suite, rpolicy), _chunk_args(task_ids, flat, keys, 0, chunk)))
+    return warm_in_parallel(jobs)
 
 
 def episode_table(suite, episodes_per_task: int, seed: int):
@@ -373,24 +391,33 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         image_size = 64  # cameras are rendered but not looked at
     default_out = "eval_expert" if expert else "eval_random"
     out_dir = pathlib.Path(out_dir or (pathlib.Path(run_dir) / "eval" if run_dir else default_out))
+    built = []
+    for name in names:
+        suite = make_suite(name, image_size=image_size)
+        if expert:
+            rpolicy = expert_policy(suite)
+        elif random_actions:
+            rpolicy = random_policy(replan_steps)
+        else:
+            rpolicy = vla_policy(policy, suite, replan_steps=replan_steps, num_steps=num_steps)
+        chunk = chunk_size or default_chunk_size(len(suite.tasks) * episodes_per_task,
+                                                 None if policy is None else policy.model_config)
+        built.append((name, suite, rpolicy, chunk))
+    if backend == "mjx" and len(built) > 1:
+        t0 = time.perf_counter()
+        n = warm_rollouts([(b[1], b[2]) for b in built], episodes_per_task=episodes_per_task, seed=seed,
+                          chunk_sizes=[b[3] for b in built])
+        if n:
+            print(f"compiled {n} suite rollouts side by side in {time.perf_counter() - t0:.0f} s", flush=True)
     results = []
     total = len(names) * 10 * episodes_per_task
     with tqdm(total=total, desc="evaluate", unit="ep", dynamic_ncols=True) as bar:
-        for name in names:
-            suite = make_suite(name, image_size=image_size)
-            if expert:
-                rpolicy = expert_policy(suite)
-            elif random_actions:
-                rpolicy = random_policy(replan_steps)
-            else:
-                rpolicy = vla_policy(policy, suite, replan_steps=replan_steps, num_steps=num_steps)
-            n_envs = len(suite.tasks) * episodes_per_task
+        for name, suite, rpolicy, chunk in built:
             if backend == "c":
                 r = evaluate_suite_c(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, expert=expert,
                                      progress=bar)
                 r.update(policy=rpolicy.name, backend="mujoco-c")
             else:
-                chunk = chunk_size or default_chunk_size(n_envs, None if policy is None else policy.model_config)
                 r = evaluate_suite(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, chunk_size=chunk,
                                    progress=bar)
                 r.update(policy=rpolicy.name, chunk_size=chunk, backend="mjx")

@@ -40,6 +40,21 @@ def _make_rollout(suite: tt.Suite, num_steps: int, images: bool):
   return jax.jit(lambda t, i, k: ex.rollout(suite, t, i, k, num_steps, images=images))
 
 
+def warm_generation(suite_names, image_size: int, batch_size: int = 50) -> int:
+  """Compiles the generation rollouts of several suites side by side into the persistent
+  cache (see ``driftjax.compile_cache.warm_in_parallel``); ``generate_suite`` then loads them."""
+  from driftjax.compile_cache import warm_in_parallel
+
+  jobs = []
+  for name in suite_names:
+    suite = tt.make_suite(name, image_size)
+    tids = jnp.zeros((batch_size,), jnp.int32)
+    keys = jax.random.split(jax.random.key(0), batch_size)
+    inits = jax.jit(jax.vmap(suite.sample_init))(keys, tids)
+    jobs.append((_make_rollout(suite, suite.max_steps, images=True), (tids, inits, keys)))
+  return warm_in_parallel(jobs)
+
+
 def episodes_from_traj(traj: dict, max_len: int | None = None):
   """Split a batched trajectory (T, B, ...) into successful per-episode frame dicts.
 
