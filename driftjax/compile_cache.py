@@ -25,34 +25,49 @@ def enable_compilation_cache(path: str | None = None) -> str:
     return path
 
 
-def warm_in_parallel(jobs, *, max_workers: int | None = None) -> int:
-    """Compiles several jitted programs side by side, into the persistent cache.
+def compile_in_parallel(jobs, *, max_workers: int | None = None) -> list:
+    """Compiles several jitted programs side by side; returns their executables.
 
     ``jobs``: ``(jitted_fn, example_args)`` pairs. XLA releases the GIL while it compiles, so
     programs that each take tens of seconds (an MJX suite's rollout scan) compile together
-    on a many-core host instead of one after another; the later ordinary calls then load
-    them from the cache. Only an optimization: a job that fails to lower or compile is
-    reported and skipped (the ordinary call will raise the real error). Does nothing when
-    the cache is off. Returns the number of programs compiled.
+    on a many-core host instead of one after another. Each result is the ahead-of-time
+    ``Compiled`` executable (call it with arguments of the example's shapes and dtypes) or
+    ``None`` where lowering or compiling failed: that is reported as a warning, and the
+    caller falls back to the ordinary jitted call, which raises the real error. The
+    persistent cache, when on, stores them as usual.
     """
     import concurrent.futures
     import warnings
 
     jobs = list(jobs)
-    if not jax.config.jax_compilation_cache_dir or len(jobs) < 2:
-        return 0
+    if not jobs:
+        return []
 
     def compile_one(job):
         fn, args = job
-        fn.lower(*args).compile()
+        return fn.lower(*args).compile()
 
-    done = 0
+    results = []
     with concurrent.futures.ThreadPoolExecutor(max_workers or len(jobs)) as pool:
         for future in [pool.submit(compile_one, job) for job in jobs]:
             try:
-                future.result()
-                done += 1
+                results.append(future.result())
             except Exception as err:  # noqa: BLE001 - an optimization must not change behaviour
                 warnings.warn(f"ahead-of-time compile skipped: {type(err).__name__}: {err}", RuntimeWarning,
                               stacklevel=2)
-    return done
+                results.append(None)
+    return results
+
+
+def call_compiled(compiled, fallback, *args):
+    """``compiled(*args)``, or ``fallback(*args)`` (the jitted function) when there is no
+    executable or the arguments do not match the one it was compiled for."""
+    if compiled is not None:
+        try:
+            return compiled(*args)
+        except (TypeError, ValueError) as err:  # argument shapes/dtypes differ from the example
+            import warnings
+
+            warnings.warn(f"ahead-of-time executable not usable ({err}); compiling on first use", RuntimeWarning,
+                          stacklevel=2)
+    return fallback(*args)

@@ -199,15 +199,20 @@ def default_chunk_size(num_envs: int, model_config=None) -> int:
 
 
 def evaluate_suite(suite, rpolicy: RolloutPolicy, *, episodes_per_task: int, seed: int, chunk_size: int,
-                   progress=None) -> dict:
-    """Runs every (task, initial state) pair; returns per-task successes and timing."""
+                   progress=None, compiled=None) -> dict:
+    """Runs every (task, initial state) pair; returns per-task successes and timing.
+
+    ``compiled``: the suite's rollout compiled ahead of time (``compile_rollouts``), if any.
+    """
+    from driftjax.compile_cache import call_compiled  # noqa: PLC0415
+
     task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
     rollout = make_rollout(suite, rpolicy)
     successes = np.zeros(len(task_ids), bool)
     start = time.perf_counter()
     for lo in range(0, len(task_ids), chunk_size):
         hi = min(lo + chunk_size, len(task_ids))
-        out = rollout(*_chunk_args(task_ids, flat, keys, lo, chunk_size))
+        out = call_compiled(compiled, rollout, *_chunk_args(task_ids, flat, keys, lo, chunk_size))
         successes[lo:hi] = np.asarray(out)[: hi - lo]
         if progress is not None:
             progress.update(hi - lo)
@@ -221,16 +226,16 @@ def _chunk_args(task_ids, flat, keys, lo: int, chunk_size: int):
     return jnp.asarray(task_ids[idx]), jax.tree.map(lambda x: jnp.asarray(x[idx]), flat), jnp.asarray(keys[idx])
 
 
-def warm_rollouts(suites_and_policies, *, episodes_per_task: int, seed: int, chunk_sizes) -> int:
-    """Compiles every suite's rollout side by side into the persistent cache, so the
-    per-suite evaluations that follow load them instead of compiling one after another."""
-    from driftjax.compile_cache import warm_in_parallel  # noqa: PLC0415
+def compile_rollouts(suites_and_policies, *, episodes_per_task: int, seed: int, chunk_sizes) -> list:
+    """Every suite's rollout compiled side by side (one thread each), for ``evaluate_suite``:
+    the suites' compiles overlap instead of running one after another."""
+    from driftjax.compile_cache import compile_in_parallel  # noqa: PLC0415
 
     jobs = []
     for (suite, rpolicy), chunk in zip(suites_and_policies, chunk_sizes):
         task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
         jobs.append((make_rollout(suite, rpolicy), _chunk_args(task_ids, flat, keys, 0, chunk)))
-    return warm_in_parallel(jobs)
+    return compile_in_parallel(jobs)
 
 
 def episode_table(suite, episodes_per_task: int, seed: int):
@@ -403,23 +408,24 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         chunk = chunk_size or default_chunk_size(len(suite.tasks) * episodes_per_task,
                                                  None if policy is None else policy.model_config)
         built.append((name, suite, rpolicy, chunk))
+    compiled = [None] * len(built)
     if backend == "mjx" and len(built) > 1:
         t0 = time.perf_counter()
-        n = warm_rollouts([(b[1], b[2]) for b in built], episodes_per_task=episodes_per_task, seed=seed,
-                          chunk_sizes=[b[3] for b in built])
-        if n:
-            print(f"compiled {n} suite rollouts side by side in {time.perf_counter() - t0:.0f} s", flush=True)
+        compiled = compile_rollouts([(b[1], b[2]) for b in built], episodes_per_task=episodes_per_task, seed=seed,
+                                    chunk_sizes=[b[3] for b in built])
+        print(f"compiled {sum(c is not None for c in compiled)} suite rollouts side by side in "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
     results = []
     total = len(names) * 10 * episodes_per_task
     with tqdm(total=total, desc="evaluate", unit="ep", dynamic_ncols=True) as bar:
-        for name, suite, rpolicy, chunk in built:
+        for (name, suite, rpolicy, chunk), executable in zip(built, compiled):
             if backend == "c":
                 r = evaluate_suite_c(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, expert=expert,
                                      progress=bar)
                 r.update(policy=rpolicy.name, backend="mujoco-c")
             else:
                 r = evaluate_suite(suite, rpolicy, episodes_per_task=episodes_per_task, seed=seed, chunk_size=chunk,
-                                   progress=bar)
+                                   progress=bar, compiled=executable)
                 r.update(policy=rpolicy.name, chunk_size=chunk, backend="mjx")
             if videos:
                 r["videos"] = write_videos(suite, rpolicy, out_dir / "videos", videos, seed, backend=backend,

@@ -269,14 +269,16 @@ def prepare_data(config, image_size: int):
     shared = _SharedWriter(writer)
     print(f"dataset {path} not found: generating {config.data.generate_episodes_per_task} demos per task "
           f"of {suites} ({backend} physics, {image_size}px) ...", flush=True)
+    compiled = {}
     if backend == "mjx" and len(suites) > 1:
         t0 = time.perf_counter()
-        if generate.warm_generation(suites, image_size):
-            print(f"compiled the generation rollouts of {len(suites)} suites side by side in "
-                  f"{time.perf_counter() - t0:.0f} s", flush=True)
+        compiled = generate.compile_generation(suites, image_size)
+        print(f"compiled the generation rollouts of {len(suites)} suites side by side in "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
     for name in suites:
         generate.generate_suite(name, config.data.generate_episodes_per_task, str(tmp), image_size=image_size,
-                                seed=config.seed, writer_factory=lambda root: shared, backend=backend)
+                                seed=config.seed, writer_factory=lambda root: shared, backend=backend,
+                                compiled_rollout=compiled.get(name))
     writer.close()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp.rename(path)

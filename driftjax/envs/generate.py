@@ -40,10 +40,10 @@ def _make_rollout(suite: tt.Suite, num_steps: int, images: bool):
   return jax.jit(lambda t, i, k: ex.rollout(suite, t, i, k, num_steps, images=images))
 
 
-def warm_generation(suite_names, image_size: int, batch_size: int = 50) -> int:
-  """Compiles the generation rollouts of several suites side by side into the persistent
-  cache (see ``driftjax.compile_cache.warm_in_parallel``); ``generate_suite`` then loads them."""
-  from driftjax.compile_cache import warm_in_parallel
+def compile_generation(suite_names, image_size: int, batch_size: int = 50) -> dict:
+  """The generation rollouts of several suites compiled side by side (one thread each):
+  suite name -> executable (or None) for ``generate_suite(..., compiled_rollout=...)``."""
+  from driftjax.compile_cache import compile_in_parallel
 
   jobs = []
   for name in suite_names:
@@ -52,7 +52,7 @@ def warm_generation(suite_names, image_size: int, batch_size: int = 50) -> int:
     keys = jax.random.split(jax.random.key(0), batch_size)
     inits = jax.jit(jax.vmap(suite.sample_init))(keys, tids)
     jobs.append((_make_rollout(suite, suite.max_steps, images=True), (tids, inits, keys)))
-  return warm_in_parallel(jobs)
+  return dict(zip(suite_names, compile_in_parallel(jobs)))
 
 
 def episodes_from_traj(traj: dict, max_len: int | None = None):
@@ -76,15 +76,18 @@ def episodes_from_traj(traj: dict, max_len: int | None = None):
 
 def generate_suite(suite_name: str, episodes_per_task: int, out: str, *, image_size: int = 64,
                    batch_size: int = 50, seed: int = 0, max_attempts: int = 4, progress: bool = True,
-                   writer_factory=None, backend: str = "mjx") -> dict:
+                   writer_factory=None, backend: str = "mjx", compiled_rollout=None) -> dict:
   """Generate ``episodes_per_task`` successful demos per task of a suite into ``out``.
 
   ``backend``: "mjx" (one jitted scan per batch; use on GPU) or "c" (MuJoCo C physics with the
   same controller and expert, images from the same JAX ray caster; practical on a small CPU).
+  ``compiled_rollout``: the MJX rollout compiled ahead of time (``compile_generation``).
 
   Returns a summary dict: per-task attempted / kept counts.
   """
   from tqdm import tqdm
+
+  from driftjax.compile_cache import call_compiled
 
   suite = tt.make_suite(suite_name, image_size)
   num_tasks = len(suite.tasks)
@@ -118,7 +121,7 @@ def generate_suite(suite_name: str, episodes_per_task: int, out: str, *, image_s
 
       traj = cpu_sim.expert_episodes_c(suite, task_ids, jax.tree.map(np.asarray, inits), k2)
     else:
-      _, traj = rollout(tids, inits, jax.random.split(k2, batch_size))
+      _, traj = call_compiled(compiled_rollout, rollout, tids, inits, jax.random.split(k2, batch_size))
       traj = jax.device_get(traj)
     for b, frames in episodes_from_traj(traj):
       t = int(task_ids[b])
