@@ -20,7 +20,7 @@ import math
 import pathlib
 import sys
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -37,11 +37,21 @@ SUITES = ("spatial", "object", "goal", "long")
 
 @dataclasses.dataclass(frozen=True)
 class RolloutPolicy:
+    """A policy as the rollout sees it.
+
+    ``act(params, pstate, states, task_ids, keys, t) -> (chunk (N, R, 7), pstate)`` and
+    ``chunk_from_obs(params, obs, task_ids, keys, t) -> (N, R, 7)`` (for the C backend) take
+    ``params`` as an argument rather than closing over it: closed-over arrays would be baked
+    into every compiled program as constants (slow to compile, one program per checkpoint),
+    while an argument lets checkpoints of one architecture share compiled rollouts.
+    """
+
     replan_steps: int
     init: Callable
     act: Callable
     name: str
-    chunk_from_obs: Callable | None = None  # (obs, task_ids, keys, t) -> (N, R, 7), for the C backend
+    chunk_from_obs: Callable | None = None
+    params: Any = None  # the pytree passed to act / chunk_from_obs (None for expert / random)
 
 
 def expert_policy(suite) -> RolloutPolicy:
@@ -52,8 +62,8 @@ def expert_policy(suite) -> RolloutPolicy:
         keys = jax.random.wrap_key_data(keys)
         return jax.vmap(lambda k, t, s: expert.expert_init(suite, k, t, s))(keys, task_ids, states)
 
-    def act(es, states, task_ids, keys, t):
-        del task_ids, keys, t
+    def act(params, es, states, task_ids, keys, t):
+        del params, task_ids, keys, t
         actions, es = jax.vmap(lambda e, s: expert.expert_act(suite, e, s))(es, states)
         return actions[:, None], es
 
@@ -63,14 +73,14 @@ def expert_policy(suite) -> RolloutPolicy:
 def random_policy(replan_steps: int = 5) -> RolloutPolicy:
     """Uniform random actions in [-1, 1] (the floor a trained policy must clearly beat)."""
 
-    def chunk_from_obs(obs, task_ids, keys, t):
-        del obs
+    def chunk_from_obs(params, obs, task_ids, keys, t):
+        del params, obs
         draw = lambda k: jax.random.uniform(jax.random.fold_in(jax.random.wrap_key_data(k), t), (replan_steps, 7),
                                             minval=-1.0, maxval=1.0)
         return jax.vmap(draw)(keys)
 
-    def act(pstate, states, task_ids, keys, t):
-        return chunk_from_obs(None, task_ids, keys, t), pstate
+    def act(params, pstate, states, task_ids, keys, t):
+        return chunk_from_obs(params, None, task_ids, keys, t), pstate
 
     return RolloutPolicy(replan_steps=replan_steps, init=lambda task_ids, states, keys: (), act=act,
                          name="random actions", chunk_from_obs=jax.jit(chunk_from_obs))
@@ -97,16 +107,16 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
     heads, head_lens = jnp.asarray(heads), jnp.asarray(head_lens)
     stats_s, stats_a = policy.norm_stats["state"], policy.norm_stats["actions"]
     steps = policy.default_num_steps() if num_steps is None else num_steps
-    params, method = policy.params, policy.method
+    method = policy.method
 
     def init(task_ids, states, keys):
         return ()
 
-    def act(pstate, states, task_ids, keys, t):
+    def act(params, pstate, states, task_ids, keys, t):
         obs = jax.vmap(suite.observe)(states)
-        return chunk_from_obs(obs, task_ids, keys, t), pstate
+        return chunk_from_obs(params, obs, task_ids, keys, t), pstate
 
-    def chunk_from_obs(obs, task_ids, keys, t):
+    def chunk_from_obs(params, obs, task_ids, keys, t):
         """{"image", "wrist_image": (N, S, S, 3) uint8, "state": (N, 8)} -> (N, R, 7) actions."""
         images = jnp.stack([obs[c] for c in cameras], axis=1)  # (N, C, S, S, 3) uint8
         n = images.shape[0]
@@ -128,20 +138,22 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
         return jnp.clip(actions[:, :replan_steps, :7], -1.0, 1.0)
 
     return RolloutPolicy(replan_steps=replan_steps, init=init, act=act, name=f"{method} ({steps} steps)",
-                         chunk_from_obs=jax.jit(chunk_from_obs))
+                         chunk_from_obs=jax.jit(chunk_from_obs), params=policy.params)
 
 
 # --------------------------------------------------------------------------------------
 # The rollout.
 
 
-def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False):
-    """jitted (task_ids (N,), inits, keys (N, 2)) -> success (N,) bool [, frames (T, N, S, S, 3)]."""
+def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, num_steps: int | None = None):
+    """jitted (params, task_ids (N,), inits, keys (N, 2)) -> success (N,) bool
+    [, frames (T, N, S, S, 3)]; ``params`` is ``rpolicy.params``. ``num_steps`` (default: the
+    longest step budget of the suite) shortens the episodes, for tests."""
     budgets = jnp.asarray([t.max_steps for t in suite.tasks], jnp.int32)
-    horizon = int(max(t.max_steps for t in suite.tasks))
+    horizon = int(num_steps or max(t.max_steps for t in suite.tasks))
     replan = rpolicy.replan_steps
 
-    def rollout(task_ids, inits, keys):
+    def rollout(params, task_ids, inits, keys):
         states = jax.vmap(suite.reset)(task_ids, inits)
         pstate = rpolicy.init(task_ids, states, keys)
         n = task_ids.shape[0]
@@ -151,7 +163,7 @@ def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False):
 
             def replan_fn(operand):
                 st, ps = operand
-                return rpolicy.act(ps, st, task_ids, keys, t)
+                return rpolicy.act(params, ps, st, task_ids, keys, t)
 
             chunk, pstate = jax.lax.cond(t % replan == 0, replan_fn, lambda op: (chunk, op[1]), (states, pstate))
             states = jax.vmap(suite.step)(states, chunk[:, t % replan])
@@ -212,7 +224,7 @@ def evaluate_suite(suite, rpolicy: RolloutPolicy, *, episodes_per_task: int, see
     start = time.perf_counter()
     for lo in range(0, len(task_ids), chunk_size):
         hi = min(lo + chunk_size, len(task_ids))
-        out = call_compiled(compiled, rollout, *_chunk_args(task_ids, flat, keys, lo, chunk_size))
+        out = call_compiled(compiled, rollout, rpolicy.params, *_chunk_args(task_ids, flat, keys, lo, chunk_size))
         successes[lo:hi] = np.asarray(out)[: hi - lo]
         if progress is not None:
             progress.update(hi - lo)
@@ -234,7 +246,7 @@ def compile_rollouts(suites_and_policies, *, episodes_per_task: int, seed: int, 
     jobs = []
     for (suite, rpolicy), chunk in zip(suites_and_policies, chunk_sizes):
         task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
-        jobs.append((make_rollout(suite, rpolicy), _chunk_args(task_ids, flat, keys, 0, chunk)))
+        jobs.append((make_rollout(suite, rpolicy), (rpolicy.params, *_chunk_args(task_ids, flat, keys, 0, chunk))))
     return compile_in_parallel(jobs)
 
 
@@ -298,7 +310,8 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
                 chunk = np.asarray(a)[:, None]
             else:
                 obs = {"image": imgs[:, 0], "wrist_image": imgs[:, 1], "state": proprio(sim)}
-                chunk = np.asarray(rpolicy.chunk_from_obs(obs, jnp.asarray(task_ids), jnp.asarray(keys), t))
+                chunk = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, jnp.asarray(task_ids),
+                                                          jnp.asarray(keys), t))
         sim.step(chunk[:, t % replan])
         successes |= reached(sim, task_ids) & (t < budgets)
         if successes.all():
@@ -352,7 +365,7 @@ def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: in
         success, frames = rollout_c(suite, rpolicy, task_ids, flat, keys, expert=expert, record_frames=True)
     else:
         success, frames = make_rollout(suite, rpolicy, record_frames=True)(
-            jnp.asarray(task_ids), jax.tree.map(jnp.asarray, flat), jnp.asarray(keys))
+            rpolicy.params, jnp.asarray(task_ids), jax.tree.map(jnp.asarray, flat), jnp.asarray(keys))
     frames, success = np.asarray(frames), np.asarray(success)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []

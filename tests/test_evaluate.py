@@ -91,3 +91,26 @@ def test_random_actions_score_near_zero_through_the_evaluator(tmp_path):
     assert report["overall"]["rate"] <= 0.1, report["suites"][0]["tasks"]
     with pytest.raises(ValueError, match="exclusive"):
         evaluate.evaluate_run(None, expert=True, random_actions=True)
+
+
+def test_mjx_rollout_runs_on_cpu_with_params_as_an_argument():
+    """The MJX rollout (the GPU path) on a few CPU steps: compiled ahead of time for one
+    chunk of environments and called through `call_compiled`, it agrees with the jit call;
+    the policy's params travel as an argument, so the program holds no weights."""
+    import jax
+    import numpy as np
+
+    from driftjax.compile_cache import call_compiled, compile_in_parallel
+    from driftjax.envs import make_suite
+
+    suite = make_suite("spatial", image_size=32)
+    rpolicy = evaluate.random_policy(replan_steps=2)
+    rpolicy = evaluate.dataclasses.replace(rpolicy, params={"w": jax.numpy.ones((3,))})  # travels, unused
+    task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=0)
+    args = (rpolicy.params, *evaluate._chunk_args(task_ids, flat, keys, 0, 4))
+    rollout = evaluate.make_rollout(suite, rpolicy, num_steps=4)
+    (compiled,) = compile_in_parallel([(rollout, args)])
+    assert compiled is not None
+    out = np.asarray(call_compiled(compiled, rollout, *args))
+    assert out.shape == (4,) and out.dtype == bool and not out.any()  # 4 random steps reach no goal
+    np.testing.assert_array_equal(out, np.asarray(rollout(*args)))
