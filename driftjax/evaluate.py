@@ -382,10 +382,10 @@ def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: in
 
 def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None,
                  use_ema=True, seed=0, videos=0, chunk_size=None, expert=False, out_dir=None,
-                 backend=None, random_actions=False) -> dict:
+                 backend=None, random_actions=False, policy=None) -> dict:
     """Evaluates a checkpoint (or the scripted expert, or uniform random actions) on the
     tabletop suites and writes the report (JSON + Markdown) to ``out_dir`` (default
-    ``<run_dir>/eval``)."""
+    ``<run_dir>/eval``). ``policy``: an already loaded `LoadedPolicy` instead of ``run_dir``."""
     if expert and random_actions:
         raise ValueError("expert and random_actions are exclusive")
     from tqdm import tqdm  # noqa: PLC0415
@@ -399,15 +399,17 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
     for n in names:
         if n not in SUITES:
             raise ValueError(f"unknown suite {n!r}; choose from {SUITES} or 'all'")
-    policy = None
-    if not (expert or random_actions):
+    if expert or random_actions:
+        policy = None
+    elif policy is None:
         from driftjax.runtime import load_policy  # noqa: PLC0415
 
         policy = load_policy(run_dir, use_ema=use_ema)
+    if policy is not None:
         image_size = policy.model_config.image_size
     else:
         image_size = 64  # cameras are rendered but not looked at
-    default_out = "eval_expert" if expert else "eval_random"
+    default_out = "eval_expert" if expert else "eval_random" if random_actions else "eval"
     out_dir = pathlib.Path(out_dir or (pathlib.Path(run_dir) / "eval" if run_dir else default_out))
     built = []
     for name in names:

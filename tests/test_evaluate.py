@@ -114,3 +114,20 @@ def test_mjx_rollout_runs_on_cpu_with_params_as_an_argument():
     out = np.asarray(call_compiled(compiled, rollout, *args))
     assert out.shape == (4,) and out.dtype == bool and not out.any()  # 4 random steps reach no goal
     np.testing.assert_array_equal(out, np.asarray(rollout(*args)))
+
+
+def test_eval_throughput_benchmark_smoke(tmp_path):
+    """benchmarks/eval_throughput.py --quick: random weights through the whole evaluator."""
+    import json
+    import pathlib
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "eval_throughput.py"), "--quick", "--out",
+                          str(tmp_path)], cwd=root, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads((tmp_path / "eval_throughput.json").read_text())
+    assert result["episodes"] == 10 and result["suites"] == ["spatial"] and result["preset"] == "tiny"
+    assert 0 < result["rollout_s"] <= result["evaluate_wall_s"]
+    assert (tmp_path / "results_seed0.json").is_file()
