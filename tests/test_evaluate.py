@@ -124,8 +124,11 @@ def test_eval_throughput_benchmark_smoke(tmp_path):
     import sys
 
     root = pathlib.Path(__file__).resolve().parents[1]
+    import os
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
     out = subprocess.run([sys.executable, str(root / "benchmarks" / "eval_throughput.py"), "--quick", "--out",
-                          str(tmp_path)], cwd=root, capture_output=True, text=True, timeout=600)
+                          str(tmp_path)], cwd=root, capture_output=True, text=True, timeout=600, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads((tmp_path / "eval_throughput.json").read_text())
     assert result["episodes"] == 10 and result["suites"] == ["spatial"] and result["preset"] == "tiny"

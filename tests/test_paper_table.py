@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import os
 import pathlib
 import statistics
 import subprocess
@@ -11,6 +12,8 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "paper_table.py"
+# Scripts under benchmarks/ import driftjax from this checkout, installed or not.
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
 
 
 def _load():
@@ -101,7 +104,7 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
     cmd = [sys.executable, str(SCRIPT), "run", "--budget", "cpu", "--cells", "flow,warm-start", "--seeds", "42",
            "--results", str(results), "--runs-dir", str(runs), "--jobs", "2"]
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, env=ENV)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     records = [json.loads(line) for line in results.read_text().splitlines()]
     assert sorted(r["row"] for r in records) == ["flow-1", "flow-10", "warm-start"]
@@ -110,7 +113,7 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
         assert set(r["suites"]) == {"spatial"} and r["suites"]["spatial"]["episodes"] == 10
         assert 0.0 <= r["overall"]["rate"] <= 1.0
     assert {r["nfe"] for r in records if r["cell"] == "flow"} == {1, 10}
-    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=ENV)
     assert again.returncode == 0 and "0 to run" in again.stdout
     assert len(results.read_text().splitlines()) == 3
 
@@ -119,7 +122,7 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     chart = tmp_path / "chart.png"
     tab = subprocess.run([sys.executable, str(SCRIPT), "table", "--results", str(results), "--budget", "cpu",
                           "--out", str(doc), "--chart", str(chart)], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300)
+                         timeout=300, env=ENV)
     assert tab.returncode == 0, tab.stderr[-3000:]
     text = doc.read_text()
     assert "intro stays" in text and "analysis stays" in text and "\nold\n" not in text
@@ -130,7 +133,7 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     diag = tmp_path / "diag.json"
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "chunk_diagnostics.py"), "--checkpoint",
                           str(runs / "cpu-flow-s42"), "--batch", "8", "--siblings", "4", "--out", str(diag)],
-                         cwd=ROOT, capture_output=True, text=True, timeout=600)
+                         cwd=ROOT, capture_output=True, text=True, timeout=600, env=ENV)
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(diag.read_text())
     assert result["method"] == "flow" and result["channels"][-1] == "grip" and len(result["pdtd_energy"]) == 7
