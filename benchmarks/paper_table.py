@@ -506,15 +506,13 @@ def bar_chart(agg: dict, names: tuple[str, ...], path: pathlib.Path, title: str)
         import matplotlib.pyplot as plt
     except ImportError as err:
         raise SystemExit("the chart needs matplotlib: pip install -e '.[bench]'") from err
-    by_name = rows_by_name()
     present = [n for n in names if n in agg]
     means = [100 * statistics.fmean(agg[n]["overall"]) for n in present]
     stds = [100 * statistics.stdev(agg[n]["overall"]) if len(agg[n]["overall"]) > 1 else 0.0 for n in present]
     fig, ax = plt.subplots(figsize=(max(4, 1.1 * len(present) + 1), 3.6), dpi=120)
     colors = ["#d62728" if n.startswith(("drift-pdtd", "post-fresh")) else "#1f77b4" for n in present]
     ax.bar(range(len(present)), means, yerr=stds, capsize=4, color=colors)
-    ax.set_xticks(range(len(present)), [by_name[n].label.split(" (")[0].split(":")[0] for n in present],
-                  rotation=30, ha="right", fontsize=8)
+    ax.set_xticks(range(len(present)), present, rotation=30, ha="right", fontsize=8)  # row names: short, exact
     ax.set_ylabel("success rate, all suites (%)")
     ax.set_title(title, fontsize=9)
     ax.set_ylim(0, max([10.0] + [m + s + 5 for m, s in zip(means, stds)]))
