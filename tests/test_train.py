@@ -154,7 +154,9 @@ def test_nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(dataset
 
 
 def test_sharded_step_matches_single_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    # The script imports driftjax from this checkout whether or not it is installed.
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     result = _run([sys.executable, str(ROOT / "tests" / "sharded_step_check.py")], env=env)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert "sharded step matches" in result.stdout
