@@ -374,7 +374,7 @@ def run_grid(args) -> int:
                         r["repeat"] = True
                 append_results(results_path, records)
                 finished.add((job.cell, job.seed))
-                estimate = max(estimate, took) if args.cell_estimate_s else took
+                estimate = max(estimate, took)  # the slowest cell seen (or the given estimate)
                 rates = ", ".join(f"{r['row']} {100 * r['overall']['rate']:.1f}%" for r in records)
                 print(f"[{elapsed:5.0f}s] done {job.cell} s{job.seed} in {took:.0f} s: {rates}", flush=True)
             else:
