@@ -41,9 +41,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import pathlib
+import shutil
 import statistics
 import subprocess
 import sys
@@ -112,6 +112,14 @@ MAIN_ROWS = ("random", "flow-10", "flow-1", "meanflow", "snapflow", "drift-step"
 ABLATION_ROWS = ("flow-1", "post-fresh", "warm-start", "expert-only")
 
 # A budget: overrides of configs/tabletop.py shared by every cell, and the evaluation size.
+# (Every cell saves one checkpoint, at its last step: `cell_config` sets that.)
+_CPU_GRID_OVERRIDES = {
+    "model.preset": "tiny", "model.image_size": 32, "model.dtype": "float32",
+    "drift.num_siblings": 4,
+    "data.generate_suites": "all", "data.generate_episodes_per_task": 4,
+    "train.steps": 1000, "train.batch_size": 16, "train.lr": 1e-3, "train.warmup_steps": 50,
+    "train.end_lr_ratio": 0.05, "train.ema_decay": 0.99, "train.log_every": 50,
+}
 BUDGETS: dict[str, dict] = {
     # One GPU: `small` at 64 px, 20 demos per task (800 demos over 40 tasks).
     "gpu": {
@@ -121,32 +129,19 @@ BUDGETS: dict[str, dict] = {
             "data.generate_suites": "all", "data.generate_episodes_per_task": 20,
             "train.steps": 2000, "train.batch_size": 64, "train.lr": 3e-4, "train.warmup_steps": 100,
             "train.end_lr_ratio": 0.05, "train.ema_decay": 0.995, "train.log_every": 100,
-            "train.save_every": 2000, "train.keep_last": 1,
         },
         "episodes_per_task": 10,
     },
     # What a 2-core CPU fills in about half an hour per seed: `tiny` at 32 px, 4 demos per
     # task. Far too small to learn the tasks; it runs every cell end to end for real.
-    "cpu-grid": {
-        "overrides": {
-            "model.preset": "tiny", "model.image_size": 32, "model.dtype": "float32",
-            "drift.num_siblings": 4,
-            "data.generate_suites": "all", "data.generate_episodes_per_task": 4,
-            "train.steps": 1000, "train.batch_size": 16, "train.lr": 1e-3, "train.warmup_steps": 50,
-            "train.end_lr_ratio": 0.05, "train.ema_decay": 0.99, "train.log_every": 50,
-            "train.save_every": 1000, "train.keep_last": 1,
-        },
-        "episodes_per_task": 2,
-    },
-    # CPU smoke budget for the tests: every code path in a minute; rates mean nothing.
+    "cpu-grid": {"overrides": _CPU_GRID_OVERRIDES, "episodes_per_task": 2},
+    # CPU smoke budget for the tests (cpu-grid, shrunk): every code path in a minute.
     "cpu": {
         "overrides": {
-            "model.preset": "tiny", "model.image_size": 32, "model.dtype": "float32",
-            "drift.num_siblings": 4,
+            **_CPU_GRID_OVERRIDES,
             "data.generate_suites": "spatial", "data.generate_episodes_per_task": 2,
-            "train.steps": 20, "train.batch_size": 8, "train.lr": 1e-3, "train.warmup_steps": 5,
+            "train.steps": 20, "train.batch_size": 8, "train.warmup_steps": 5,
             "train.end_lr_ratio": 0.1, "train.ema_decay": 0.9, "train.log_every": 10,
-            "train.save_every": 20, "train.keep_last": 1,
         },
         "episodes_per_task": 1,
         "suites": "spatial",
@@ -208,6 +203,8 @@ def cell_config(budget: str, cell: str, seed: int, runs_dir: pathlib.Path):
     config.data.path = str(data_dir(runs_dir, budget))
     config.data.generate = False  # generated once by the parent, before any cell starts
     config.run_dir = str(run_dir(runs_dir, budget, cell, seed))
+    config.train.save_every = config.train.steps  # one checkpoint, at the end: all a cell needs
+    config.train.keep_last = 1
     config.train.progress = False
     config.eval.enabled = False
     parent = CELLS[cell].parent
@@ -403,8 +400,6 @@ def run_grid(args) -> int:
             todo.remove((c, s))
             rd = run_dir(runs_dir, budget, c, s)
             if has_checkpoint(rd):  # a half-finished or repeated run: start clean
-                import shutil
-
                 shutil.rmtree(rd)
             out_json = logs / f"{budget}-{c}-s{s}.json"
             out_json.unlink(missing_ok=True)
