@@ -45,6 +45,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from train_throughput import (  # noqa: E402  (shared benchmark helpers, same folder)
     GIB,
+    add_sweep_args,
     child_main,
     compiled_memory,
     device_memory,
@@ -281,10 +282,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-check", action="store_true", help="skip the 1-device reference runs")
     ap.add_argument("--fit-check", action="store_true", help="only: does one step fit one device at batch 1..4")
     ap.add_argument("--fit-batches", default="1,2,3,4")
-    ap.add_argument("--budget-s", type=float, default=560.0, help="wall-clock budget of the whole run")
-    ap.add_argument("--config-timeout-s", type=float, default=400.0)
-    ap.add_argument("--fresh", action="store_true", help="ignore results already in the output file")
-    ap.add_argument("--child", help=argparse.SUPPRESS)
+    add_sweep_args(ap, "run")
     args = ap.parse_args(argv)
     if args.child:
         return child_main(args.child, measure)

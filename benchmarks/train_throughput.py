@@ -238,6 +238,14 @@ def run_child(script: str, spec: dict, timeout_s: float) -> dict:
     return result
 
 
+def add_sweep_args(ap: argparse.ArgumentParser, what: str) -> None:
+    """The arguments every subprocess sweep takes: time bounds, --fresh, the hidden --child."""
+    ap.add_argument("--budget-s", type=float, default=560.0, help=f"wall-clock budget of the whole {what}")
+    ap.add_argument("--config-timeout-s", type=float, default=400.0, help="per-configuration limit")
+    ap.add_argument("--fresh", action="store_true", help="ignore results already in the output file")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+
+
 def child_main(spec_json: str, body) -> int:
     """Child side: ``body(spec, result) -> dict`` fills ``result`` as it goes; OOM and other
     errors become results (with what was measured before them), not crashes."""
@@ -403,11 +411,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-remat", action="store_true", help="disable layer rematerialization")
     ap.add_argument("--steps", type=int, default=10, help="timed steps per configuration")
     ap.add_argument("--warmup", type=int, default=2, help="untimed steps after the compile")
-    ap.add_argument("--budget-s", type=float, default=560.0, help="wall-clock budget of the whole sweep")
-    ap.add_argument("--config-timeout-s", type=float, default=400.0, help="per-configuration limit")
-    ap.add_argument("--fresh", action="store_true", help="ignore results already in the output file")
     ap.add_argument("--quick", action="store_true", help="CPU smoke test: tiny, float32, batch 4, G 1,2,8, 2 steps")
-    ap.add_argument("--child", help=argparse.SUPPRESS)
+    add_sweep_args(ap, "sweep")
     args = ap.parse_args(argv)
     if args.child:
         return child_main(args.child, measure)
