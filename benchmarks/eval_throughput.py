@@ -26,7 +26,6 @@ import sys
 import time
 
 import jax
-import numpy as np
 
 
 def random_policy_of(preset: str, image_size: int, dtype: str | None, method: str):
@@ -108,5 +107,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    np.set_printoptions(precision=3)
     sys.exit(main())

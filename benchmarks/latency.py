@@ -79,6 +79,7 @@ def bench_config(cfg: M.ModelConfig, *, iters: int, warmup: int, param_dtype: st
     obs = _observation(cfg, jax.random.key(1))
     noise = jax.random.normal(jax.random.key(2), (1, cfg.action_horizon, cfg.action_dim))
     key = jax.random.key(3)
+    prefix = jax.jit(lambda p, o: M.encode_prefix(p, cfg, o))
     out = {}
     params_by_head = {}
     for name in methods:
@@ -93,8 +94,7 @@ def bench_config(cfg: M.ModelConfig, *, iters: int, warmup: int, param_dtype: st
                 params = jax.tree.map(lambda x: x.astype(param_dtype), params)
             params_by_head[family] = params
         params = params_by_head[family]
-        if "prefix" not in out:
-            prefix = jax.jit(lambda p, o: M.encode_prefix(p, cfg, o))
+        if "prefix" not in out:  # the backbone is the same for every head: time it once
             out["prefix"] = _timeit(prefix, params, obs, iters=iters, warmup=warmup)
         cache = jax.block_until_ready(prefix(params, obs))
         expert = jax.jit(lambda p, c, n, h=head, k=steps: M.sample_from_cache(p, cfg, c, n, method=h, num_steps=k))

@@ -6,7 +6,9 @@ second run (a resume, an evaluation of the same shapes, the test suite) skip it.
 
 from __future__ import annotations
 
+import concurrent.futures
 import os
+import warnings
 
 import jax
 
@@ -36,9 +38,6 @@ def compile_in_parallel(jobs, *, max_workers: int | None = None) -> list:
     caller falls back to the ordinary jitted call, which raises the real error. The
     persistent cache, when on, stores them as usual.
     """
-    import concurrent.futures
-    import warnings
-
     jobs = list(jobs)
     if not jobs:
         return []
@@ -66,8 +65,6 @@ def call_compiled(compiled, fallback, *args):
         try:
             return compiled(*args)
         except (TypeError, ValueError) as err:  # argument shapes/dtypes differ from the example
-            import warnings
-
             warnings.warn(f"ahead-of-time executable not usable ({err}); compiling on first use", RuntimeWarning,
                           stacklevel=2)
     return fallback(*args)

@@ -335,7 +335,7 @@ def summarize(suite, task_ids, successes, seconds: float) -> dict:
 
 
 def format_table(results: list[dict]) -> str:
-    lines = [f"| suite | task | success | 95% CI |", "| --- | --- | --- | --- |"]
+    lines = ["| suite | task | success | 95% CI |", "| --- | --- | --- | --- |"]
     for r in results:
         for t in r["tasks"]:
             lines.append(f"| {r['suite']} | {t['instruction']} | {100 * t['rate']:.1f}% ({t['successes']}/{t['episodes']}) "

@@ -97,6 +97,8 @@ def test_mjx_rollout_runs_on_cpu_with_params_as_an_argument():
     """The MJX rollout (the GPU path) on a few CPU steps: compiled ahead of time for one
     chunk of environments and called through `call_compiled`, it agrees with the jit call;
     the policy's params travel as an argument, so the program holds no weights."""
+    import dataclasses
+
     import jax
     import numpy as np
 
@@ -105,7 +107,7 @@ def test_mjx_rollout_runs_on_cpu_with_params_as_an_argument():
 
     suite = make_suite("spatial", image_size=32)
     rpolicy = evaluate.random_policy(replan_steps=2)
-    rpolicy = evaluate.dataclasses.replace(rpolicy, params={"w": jax.numpy.ones((3,))})  # travels, unused
+    rpolicy = dataclasses.replace(rpolicy, params={"w": jax.numpy.ones((3,))})  # travels, unused
     task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=0)
     args = (rpolicy.params, *evaluate._chunk_args(task_ids, flat, keys, 0, 4))
     rollout = evaluate.make_rollout(suite, rpolicy, num_steps=4)
