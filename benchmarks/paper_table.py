@@ -22,18 +22,20 @@ plays the flow-pretrained pi0.5, then
 Every cell trains for the budget's steps, so a post-trained cell has seen twice the steps
 of a from-scratch one; the tables say so.
 
-    # GPU: fill what fits in ~9 minutes, 3 trainings at once on one card
-    python benchmarks/paper_table.py run --budget gpu --seeds 42 --jobs 3 --deadline-s 540 \\
-        --results docs/results/paper_grid.jsonl
+    # GPU, one ~9-minute device call; repeat it: finished cells are skipped, cells cut at
+    # the deadline resume from their last checkpoint if the machine is still warm
+    python benchmarks/paper_table.py run --budget gpu-pilot --seeds 42 --cells flow --deadline-s 540 \\
+        --keep-every 2000 --results docs/results/paper_grid.jsonl
     # CPU smoke test of the whole pipeline (tiny model: numbers mean nothing)
     python benchmarks/paper_table.py run --budget cpu --cells flow,drift-pdtd --seeds 42 \\
         --results /tmp/grid.jsonl --runs-dir /tmp/grid
     # tables + chart
     python benchmarks/paper_table.py table --results docs/results/paper_grid.jsonl --budget gpu \\
-        --latency docs/results/latency_methods_h100.json --out docs/results.md
+        --latency docs/results/latency_methods_small64_h100.json --out docs/results.md
 
-Data: one demo dataset per budget (generated once, seed 0, shared by every cell and
-seed); only the training/evaluation seed varies.
+Data: one demo dataset per data setting (generated once, seed 0, shared by every cell,
+seed and budget with the same suites, pixels and demo count); only the training/evaluation
+seed varies. docs/results.md has the budgets' story and the commands for the GPU grid.
 """
 
 from __future__ import annotations
@@ -120,17 +122,25 @@ _CPU_GRID_OVERRIDES = {
     "train.steps": 1000, "train.batch_size": 16, "train.lr": 1e-3, "train.warmup_steps": 50,
     "train.end_lr_ratio": 0.05, "train.ema_decay": 0.99, "train.log_every": 50,
 }
+_GPU_OVERRIDES = {
+    "model.preset": "small", "model.image_size": 64, "model.dtype": "bfloat16",
+    "drift.num_siblings": 8,
+    "data.generate_suites": "all", "data.generate_episodes_per_task": 20,
+    "train.steps": 2000, "train.batch_size": 64, "train.lr": 3e-4, "train.warmup_steps": 100,
+    "train.end_lr_ratio": 0.05, "train.ema_decay": 0.995, "train.log_every": 100,
+}
 BUDGETS: dict[str, dict] = {
-    # One GPU: `small` at 64 px, 20 demos per task (800 demos over 40 tasks).
-    "gpu": {
-        "overrides": {
-            "model.preset": "small", "model.image_size": 64, "model.dtype": "bfloat16",
-            "drift.num_siblings": 8,
-            "data.generate_suites": "all", "data.generate_episodes_per_task": 20,
-            "train.steps": 2000, "train.batch_size": 64, "train.lr": 3e-4, "train.warmup_steps": 100,
-            "train.end_lr_ratio": 0.05, "train.ema_decay": 0.995, "train.log_every": 100,
-        },
-        "episodes_per_task": 10,
+    # One GPU: `small` at 64 px, 20 demos per task (800 demos over 40 tasks), 2000 steps.
+    # The session-3 pilot (docs/results.md): PDTD scored 0.15% of 2000 episodes at this
+    # budget, so it is too small to decide anything; kept for that record.
+    "gpu": {"overrides": _GPU_OVERRIDES, "episodes_per_task": 10, "save_every": 500},
+    # The same, 8x the steps: run with `--keep-every 2000` and benchmarks/learning_curve.py
+    # to find how many steps the flow baseline needs to clearly beat the random floor; the
+    # grid's budget is then chosen from that curve.
+    "gpu-pilot": {
+        "overrides": {**_GPU_OVERRIDES, "train.steps": 16_000, "train.warmup_steps": 300,
+                      "train.ema_decay": 0.999, "train.log_every": 250},
+        "episodes_per_task": 10, "save_every": 2000,
     },
     # What a 2-core CPU fills in about half an hour per seed: `tiny` at 32 px, 4 demos per
     # task. Far too small to learn the tasks; it runs every cell end to end for real.
@@ -193,7 +203,7 @@ def done_cells(records: list[dict], budget: str) -> set[tuple[str, int]]:
 # One cell (runs in its own process: a crash or OOM costs that cell only).
 
 
-def cell_config(budget: str, cell: str, seed: int, runs_dir: pathlib.Path):
+def cell_config(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, keep_every: int = 0):
     from driftjax import configlib
 
     config = configlib.load_config_file("tabletop")
@@ -203,8 +213,11 @@ def cell_config(budget: str, cell: str, seed: int, runs_dir: pathlib.Path):
     config.data.path = str(data_dir(runs_dir, budget))
     config.data.generate = False  # generated once by the parent, before any cell starts
     config.run_dir = str(run_dir(runs_dir, budget, cell, seed))
-    config.train.save_every = config.train.steps  # one checkpoint, at the end: all a cell needs
+    # One checkpoint kept; saved every `save_every` steps so that a cell cut at the deadline
+    # resumes there on the next run on the same machine (a fresh machine starts over).
+    config.train.save_every = BUDGETS[budget].get("save_every", config.train.steps)
     config.train.keep_last = 1
+    config.train.keep_every = keep_every  # extra checkpoints for a learning curve; training is unchanged
     config.train.progress = False
     config.eval.enabled = False
     parent = CELLS[cell].parent
@@ -214,16 +227,34 @@ def cell_config(budget: str, cell: str, seed: int, runs_dir: pathlib.Path):
 
 
 def data_dir(runs_dir: pathlib.Path, budget: str) -> pathlib.Path:
-    return runs_dir / f"data-{budget}"
+    """The demo dataset's directory: named by what it holds, so budgets that differ only in
+    training share one dataset (generating it is minutes on a fresh GPU machine)."""
+    o = BUDGETS[budget]["overrides"]
+    suites = o["data.generate_suites"].replace(",", "+")
+    return runs_dir / f"data-{suites}-{o['model.image_size']}px-{o['data.generate_episodes_per_task']}demos"
 
 
 def run_dir(runs_dir: pathlib.Path, budget: str, cell: str, seed: int) -> pathlib.Path:
     return runs_dir / f"{budget}-{cell}-s{seed}"
 
 
-def has_checkpoint(path: pathlib.Path) -> bool:
+def latest_step(path: pathlib.Path) -> int | None:
+    """The newest finished checkpoint's step in a run directory (orbax's in-progress
+    directories carry a suffix, so only all-digit names count), or None."""
     ckpts = path / "checkpoints"
-    return ckpts.is_dir() and any(p.name.isdigit() for p in ckpts.iterdir())
+    steps = [int(p.name) for p in ckpts.iterdir() if p.name.isdigit()] if ckpts.is_dir() else []
+    return max(steps, default=None)
+
+
+def is_trained(path: pathlib.Path, budget: str) -> bool:
+    """Whether the run holds its budget's final checkpoint (what a child cell starts from)."""
+    return latest_step(path) == BUDGETS[budget]["overrides"]["train.steps"]
+
+
+def last_metrics(path: pathlib.Path) -> dict:
+    """The last line of a run's metrics.jsonl ({} if none)."""
+    lines = (path / "metrics.jsonl").read_text().splitlines() if (path / "metrics.jsonl").is_file() else []
+    return json.loads(lines[-1]) if lines else {}
 
 
 def child_data(budget: str, runs_dir: pathlib.Path) -> None:
@@ -238,7 +269,7 @@ def child_data(budget: str, runs_dir: pathlib.Path) -> None:
 
 
 def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_json: pathlib.Path,
-               videos: int = 0) -> None:
+               videos: int = 0, keep_every: int = 0) -> None:
     """Trains one cell, evaluates its rows (``videos`` GIFs per suite of the first row, in
     ``<run_dir>/eval/videos``), writes their records to ``out_json``."""
     import jax
@@ -248,9 +279,17 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
     from driftjax.train import train
 
     enable_compilation_cache()
-    config = cell_config(budget, cell, seed, runs_dir)
+    config = cell_config(budget, cell, seed, runs_dir, keep_every)
+    rd = pathlib.Path(config.run_dir)
+    resumed_from = latest_step(rd) if CELLS[cell].trains else None
     t0 = time.time()
-    summary = train(config) if CELLS[cell].trains else {}
+    if not CELLS[cell].trains:
+        metrics = {}
+    elif is_trained(rd, budget):  # trained by a run that was cut while evaluating
+        print(f"{rd} is trained already (step {latest_step(rd)}): evaluating only", flush=True)
+        metrics = last_metrics(rd)
+    else:  # fresh, or resumed from the checkpoint of a run cut at the deadline
+        metrics = train(config, resume=resumed_from is not None).get("metrics") or last_metrics(rd)
     train_s = time.time() - t0
     records = []
     for row in CELLS[cell].rows:
@@ -266,7 +305,8 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
             "device": jax.devices()[0].device_kind,
             "train_steps": int(config.train.steps) if CELLS[cell].trains else 0,
             "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - t1, 1),
-            "final_metrics": summary.get("metrics", {}),
+            "resumed_from_step": resumed_from,  # train_seconds covers only the steps after it
+            "final_metrics": metrics,
             "overall": report["overall"],
             "suites": {s["suite"]: {k: s[k] for k in ("successes", "episodes", "rate", "ci95", "tasks") if k in s}
                        for s in report["suites"]},
@@ -326,7 +366,7 @@ def run_grid(args) -> int:
     # repeat run, recorded but not used by the tables) if it was recorded elsewhere.
     for c, s in list(todo):
         parent = CELLS[c].parent
-        if parent and (parent, s) not in todo and not has_checkpoint(run_dir(runs_dir, budget, parent, s)):
+        if parent and (parent, s) not in todo and not is_trained(run_dir(runs_dir, budget, parent, s), budget):
             todo.insert(0, (parent, s))
     # Parents first (others wait on them), then by seed, so a partial run completes seeds.
     todo.sort(key=lambda cs: (cs[1], CELLS[cs[0]].parent is not None))
@@ -360,7 +400,8 @@ def run_grid(args) -> int:
                     job.proc.wait()
                     running.remove(job)
                     failed.add((job.cell, job.seed))
-                    print(f"[{elapsed:5.0f}s] killed {job.cell} s{job.seed} at the deadline (not recorded)", flush=True)
+                    print(f"[{elapsed:5.0f}s] killed {job.cell} s{job.seed} at the deadline (not recorded; the next "
+                          "run on this machine resumes it from its last checkpoint)", flush=True)
                 continue
             running.remove(job)
             took = time.time() - job.started
@@ -389,7 +430,7 @@ def run_grid(args) -> int:
                     failed.add((c, s))
                     print(f"skipping {c} s{s}: its parent {parent} failed", flush=True)
                     continue
-                if not has_checkpoint(run_dir(runs_dir, budget, parent, s)) or any(
+                if not is_trained(run_dir(runs_dir, budget, parent, s), budget) or any(
                         (j.cell, j.seed) == (parent, s) for j in running):
                     continue
             if args.deadline_s and time.time() - t_start + estimate > args.deadline_s:
@@ -399,19 +440,20 @@ def run_grid(args) -> int:
                 continue
             todo.remove((c, s))
             rd = run_dir(runs_dir, budget, c, s)
-            if has_checkpoint(rd):  # a half-finished or repeated run: start clean
+            if rd.exists() and latest_step(rd) is None:  # cut before its first checkpoint: start clean
                 shutil.rmtree(rd)
             out_json = logs / f"{budget}-{c}-s{s}.json"
             out_json.unlink(missing_ok=True)
             log = logs / f"{budget}-{c}-s{s}.log"
             videos = args.videos if c in args.video_cells.split(",") and s == seeds[0] else 0
             job = Job(c, s, _spawn(["_cell", "--budget", budget, "--cell", c, "--seed", str(s), "--runs-dir",
-                                    str(runs_dir), "--out-json", str(out_json), "--videos", str(videos)], log, env),
+                                    str(runs_dir), "--out-json", str(out_json), "--videos", str(videos),
+                                    "--keep-every", str(args.keep_every)], log, env),
                       time.time(), out_json, log)
             running.append(job)
             print(f"[{time.time() - t_start:5.0f}s] started {c} s{s} (log {log})", flush=True)
         if todo and not running and all(
-                CELLS[c].parent and not has_checkpoint(run_dir(runs_dir, budget, CELLS[c].parent, s)) for c, s in todo):
+                CELLS[c].parent and not is_trained(run_dir(runs_dir, budget, CELLS[c].parent, s), budget) for c, s in todo):
             for c, s in todo:
                 print(f"cannot run {c} s{s}: no checkpoint of its parent {CELLS[c].parent}", flush=True)
             break
@@ -581,6 +623,9 @@ def main(argv=None) -> int:
     r.add_argument("--video-cells", default="drift-pdtd,flow", help="cells whose evaluation writes --videos")
     r.add_argument("--cell-estimate-s", type=float, default=0.0,
                    help="expected seconds per cell before one has finished (then the slowest seen)")
+    r.add_argument("--keep-every", type=int, default=0,
+                   help="also keep every Nth step's checkpoint (for benchmarks/learning_curve.py; "
+                        "~0.9 GB each at `small`)")
     t = sub.add_parser("table", help="assemble docs/results.md tables and the chart")
     t.add_argument("--results", default="docs/results/paper_grid.jsonl")
     t.add_argument("--budget", default="gpu", choices=sorted(BUDGETS))
@@ -597,6 +642,7 @@ def main(argv=None) -> int:
     c.add_argument("--runs-dir", required=True)
     c.add_argument("--out-json", required=True)
     c.add_argument("--videos", type=int, default=0)
+    c.add_argument("--keep-every", type=int, default=0)
     args = ap.parse_args(argv)
     if args.command == "run":
         if args.jobs < 1:
@@ -608,7 +654,7 @@ def main(argv=None) -> int:
         child_data(args.budget, pathlib.Path(args.runs_dir))
         return 0
     child_cell(args.budget, args.cell, args.seed, pathlib.Path(args.runs_dir), pathlib.Path(args.out_json),
-               videos=args.videos)
+               videos=args.videos, keep_every=args.keep_every)
     return 0
 
 

@@ -1,10 +1,13 @@
 """The evaluator: statistics on CPU; the scripted demonstrators through it on a GPU."""
 
 import math
+import pathlib
 
 import pytest
 
 from driftjax import evaluate
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_wilson_interval_matches_closed_forms():
@@ -54,32 +57,80 @@ def test_scripted_expert_through_the_evaluator_on_cpu(tmp_path):
         assert gif.n_frames > 10 and gif.size[0] >= 128
 
 
-def test_a_trained_policy_evaluates_end_to_end_on_cpu(tmp_path):
-    """A tiny policy trained for 200 steps (on a synthetic LIBERO-named dataset) runs through
-    `python -m driftjax.evaluate`; the report is written and the evaluation is deterministic."""
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A tiny policy trained for 200 steps on a synthetic LIBERO-named dataset, with its
+    step-100 and step-200 checkpoints kept."""
     import subprocess
     import sys
 
     from driftjax.data.synthetic import write_synthetic_dataset
 
-    data = write_synthetic_dataset(tmp_path / "data", lengths=(30, 25, 40, 20), image_size=32)
-    run = tmp_path / "run"
+    tmp = tmp_path_factory.mktemp("tiny_run")
+    data = write_synthetic_dataset(tmp / "data", lengths=(30, 25, 40, 20), image_size=32)
+    run = tmp / "run"
     cmd = [sys.executable, "-m", "driftjax.train", "--config", "tiny", f"--config.data.path={data}",
-           f"--config.run_dir={run}", "--config.train.steps=200", "--config.train.save_every=200",
-           "--config.train.log_every=50", "--config.train.progress=False"]
-    assert subprocess.run(cmd, capture_output=True, timeout=900).returncode == 0
+           f"--config.run_dir={run}", "--config.train.steps=200", "--config.train.save_every=100",
+           "--config.train.keep_every=100", "--config.train.log_every=50", "--config.train.progress=False"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return run
+
+
+def test_a_trained_policy_evaluates_end_to_end_on_cpu(tiny_run, tmp_path):
+    """The trained policy runs through `python -m driftjax.evaluate`; the report is written
+    and the evaluation is deterministic."""
+    import json
+    import subprocess
+    import sys
+
     reports = []
     for out in ("a", "b"):
-        result = subprocess.run([sys.executable, "-m", "driftjax.evaluate", "--checkpoint", str(run), "--suite", "spatial",
-                                 "--episodes-per-task", "1", "--out", str(tmp_path / out)],
+        result = subprocess.run([sys.executable, "-m", "driftjax.evaluate", "--checkpoint", str(tiny_run), "--suite",
+                                 "spatial", "--episodes-per-task", "1", "--out", str(tmp_path / out)],
                                 capture_output=True, text=True, timeout=900)
         assert result.returncode == 0, result.stderr[-3000:]
         assert "overall" in result.stdout
-        import json
-
         reports.append(json.loads((tmp_path / out / "results_seed0.json").read_text()))
     assert reports[0]["suites"][0]["episodes"] == 10 and reports[0]["step"] == 200
     assert [t["successes"] for t in reports[0]["suites"][0]["tasks"]] == [t["successes"] for t in reports[1]["suites"][0]["tasks"]]
+
+
+def test_learning_curve_evaluates_every_checkpoint_like_the_evaluator(tiny_run, tmp_path, monkeypatch):
+    """benchmarks/learning_curve.py: one point per kept checkpoint, each rolled out with that
+    step's params (the rollouts are built once, only the params change) and scoring what
+    `evaluate_run` reports for that step on the same episodes; a missing step is an error
+    that lists the real ones."""
+    import importlib.util
+
+    import jax
+    import numpy as np
+
+    from driftjax.runtime import load_policy
+
+    spec = importlib.util.spec_from_file_location("learning_curve", ROOT / "benchmarks" / "learning_curve.py")
+    lc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lc)
+
+    def checksum(params):
+        return float(sum(np.abs(np.asarray(x, np.float64)).sum() for x in jax.tree.leaves(params)))
+
+    seen, real = [], evaluate.evaluate_suite_c
+    monkeypatch.setattr(evaluate, "evaluate_suite_c", lambda suite, rp, **k: seen.append(checksum(rp.params)) or real(suite, rp, **k))
+    curve = lc.learning_curve(tiny_run, suites="spatial", episodes_per_task=1, seed=3)
+    assert [p["step"] for p in curve["points"]] == [100, 200]
+    policies = {step: load_policy(tiny_run, step=step) for step in (100, 200)}
+    assert seen == pytest.approx([checksum(policies[100].params), checksum(policies[200].params)])
+    assert seen[0] != pytest.approx(seen[1])  # the two checkpoints really differ
+    monkeypatch.setattr(evaluate, "evaluate_suite_c", real)
+    for point in curve["points"]:
+        report = evaluate.evaluate_run(tiny_run, policy=policies[point["step"]], suites="spatial",
+                                       episodes_per_task=1, seed=3, out_dir=tmp_path / str(point["step"]))
+        assert point["suites"]["spatial"]["successes"] == report["suites"][0]["successes"]
+        assert point["overall"]["episodes"] == 10
+    assert "| 100 |" in lc.markdown(curve) and "| 200 |" in lc.markdown(curve)
+    with pytest.raises(SystemExit, match=r"no checkpoint at steps \[150\]; it has \[100, 200\]"):
+        lc.checkpoint_steps(tiny_run, "100,150")
 
 
 def test_random_actions_score_near_zero_through_the_evaluator(tmp_path):

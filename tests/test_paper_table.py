@@ -45,7 +45,7 @@ def test_every_cell_builds_a_valid_config(cell, tmp_path):
         validate(config)
         assert config.seed == 43
         assert config.run_dir == str(tmp_path / f"{budget}-{cell}-s43")
-        assert config.data.path == str(tmp_path / f"data-{budget}")  # one dataset for all seeds
+        assert config.data.path == str(pt.data_dir(tmp_path, budget))  # one dataset for all seeds
         assert config.train.steps == pt.BUDGETS[budget]["overrides"]["train.steps"]
         assert config.model.preset == pt.BUDGETS[budget]["overrides"]["model.preset"]
         parent = pt.CELLS[cell].parent
@@ -59,6 +59,13 @@ def test_every_cell_builds_a_valid_config(cell, tmp_path):
     assert (c.method, c.init.expert, c.train.freeze_backbone) == expected
     if cell.startswith("drift-"):
         assert c.drift.geometry == cell.split("-")[1]
+
+
+def test_budgets_that_differ_only_in_training_share_their_dataset(tmp_path):
+    assert pt.data_dir(tmp_path, "gpu") == pt.data_dir(tmp_path, "gpu-pilot")
+    assert pt.data_dir(tmp_path, "gpu") != pt.data_dir(tmp_path, "cpu-grid")  # other px and demos
+    assert pt.data_dir(tmp_path, "cpu-grid") != pt.data_dir(tmp_path, "cpu")  # other suites
+    assert len({pt.data_dir(tmp_path, b) for b in pt.BUDGETS}) == len(pt.BUDGETS) - 1
 
 
 def test_unknown_cell_is_an_error():
@@ -95,6 +102,43 @@ def test_latency_column_reads_benchmarks_latency_json():
     assert pt.latency_ms(latency, "flow10") == "9.50"
     assert pt.latency_ms(latency, "snapflow1") == "—"
     assert pt.latency_ms(None, "drift") == "—"
+
+
+def test_latest_step_ignores_unfinished_checkpoints(tmp_path):
+    run = tmp_path / "run"
+    assert pt.latest_step(run) is None
+    (run / "checkpoints" / "5").mkdir(parents=True)
+    (run / "checkpoints" / "20.orbax-checkpoint-tmp-123").mkdir()  # a save in progress
+    assert pt.latest_step(run) == 5
+    assert not pt.is_trained(run, "cpu")  # the cpu budget trains 20 steps
+    (run / "checkpoints" / "20").mkdir()
+    assert pt.latest_step(run) == 20 and pt.is_trained(run, "cpu")
+
+
+@pytest.mark.parametrize("saved, expect_train, expect_resume", [(None, True, False), (10, True, True),
+                                                                 (20, False, None)])
+def test_cell_trains_fresh_resumes_or_only_evaluates(saved, expect_train, expect_resume, tmp_path, monkeypatch):
+    """A cell cut at the deadline is picked up where it stopped: no checkpoint trains from
+    scratch, an intermediate one resumes, the final one goes straight to evaluation."""
+    import driftjax.evaluate
+    import driftjax.train
+
+    runs = tmp_path / "runs"
+    rd = pt.run_dir(runs, "cpu", "drift-pdtd", 42)
+    if saved is not None:
+        (rd / "checkpoints" / str(saved)).mkdir(parents=True)
+        (rd / "metrics.jsonl").write_text(json.dumps({"step": saved, "loss": 1.5}) + "\n")
+    calls = []
+    monkeypatch.setattr(driftjax.train, "train",
+                        lambda config, resume=False: calls.append(resume) or {"metrics": {"loss": 0.5}})
+    report = {"overall": {"rate": 0.0}, "suites": [{"suite": "spatial", "rate": 0.0, "successes": 0, "episodes": 10}]}
+    monkeypatch.setattr(driftjax.evaluate, "evaluate_run", lambda *a, **k: report)
+    out = tmp_path / "cell.json"
+    pt.child_cell("cpu", "drift-pdtd", 42, runs, out)
+    record, = json.loads(out.read_text())
+    assert calls == ([expect_resume] if expect_train else [])
+    assert record["resumed_from_step"] == saved
+    assert record["final_metrics"] == ({"loss": 0.5} if expect_train else {"step": 20, "loss": 1.5})
 
 
 def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
