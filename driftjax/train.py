@@ -383,6 +383,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     if latest is not None:
         meta = checkpointer.read_meta(latest)
         ckpt_lib.check_compatible(meta["config"], config_json)
+    t_setup = time.perf_counter()
     data_path = prepare_data(config, model_config.image_size)
     dataset = LeRobotDataset(data_path)
     norm_stats = NormStats.from_json(meta["norm_stats"]) if meta else None
@@ -415,6 +416,9 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
         if is_main:
             (run_dir / "config.json").write_text(json.dumps(config_json, indent=2))
             save_norm_stats(norm_stats, run_dir / "norm_stats.json")
+    if is_main:
+        print(f"{data_path}: {dataset.num_episodes} episodes, {dataset.num_frames} frames; {model_config.name} "
+              f"state ready in {time.perf_counter() - t_setup:.0f} s", flush=True)
 
     def save(step: int) -> None:
         meta_out = {
@@ -457,6 +461,9 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
             batch = inputs.model_batch(next(iterator), model_config, tokenizer)
             batch = sharding.global_batch_from_local(batch, mesh)
             state, metrics = step_fn(state, batch)
+            if step == start_step and is_main:
+                jax.block_until_ready(metrics["loss"])  # once: the first step includes the compile
+                print(f"first step (compile included) in {time.perf_counter() - t_last:.0f} s", flush=True)
             pending.append((step + 1, metrics["loss"]))
             steps_since += 1
             done = step + 1
@@ -474,6 +481,9 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
                     if energy is not None:
                         post["energy"] = f"{energy:.3g}"
                     progress.set_postfix(post, refresh=False)
+                elif is_main:  # no bar (logs, batch jobs): one line per log interval instead
+                    print(f"step {done}/{total} loss {values['loss']:.4g} lr {values['lr']:.2e} "
+                          f"{values['steps_per_s']:.2f} steps/s", flush=True)
             if progress is not None:
                 progress.update(1)
             if done % config.train.save_every == 0 or done == total:

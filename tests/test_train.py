@@ -82,6 +82,11 @@ def test_killed_run_resumes_to_the_same_params(dataset, tmp_path):
     steps = ["--config.train.steps=60", "--config.train.save_every=10", "--config.train.log_every=10"]
     straight = _run(_train_cmd(dataset, tmp_path / "straight", *steps))
     assert straight.returncode == 0, straight.stderr[-3000:]
+    # Without a progress bar the run still reports: its data, the compile, every log interval.
+    assert "4 episodes, 115 frames" in straight.stdout
+    assert "first step (compile included)" in straight.stdout
+    assert [line.split()[1] for line in straight.stdout.splitlines() if line.startswith("step ")] == \
+        [f"{n}/60" for n in range(10, 61, 10)]
 
     killed_dir = tmp_path / "killed"
     proc = subprocess.Popen(_train_cmd(dataset, killed_dir, *steps), cwd=ROOT,
