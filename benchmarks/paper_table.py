@@ -308,7 +308,8 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
             "resumed_from_step": resumed_from,  # train_seconds covers only the steps after it
             "final_metrics": metrics,
             "overall": report["overall"],
-            "suites": {s["suite"]: {k: s[k] for k in ("successes", "episodes", "rate", "ci95", "tasks") if k in s}
+            "suites": {s["suite"]: {k: s[k] for k in ("successes", "episodes", "rate", "ci95", "moved", "raised", "tasks")
+                                    if k in s}
                        for s in report["suites"]},
             "budget_overrides": BUDGETS[budget]["overrides"], "cell_overrides": CELLS[cell].overrides,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -482,7 +483,9 @@ def fmt_pct(values: list[float]) -> str:
 
 
 def aggregate(records: list[dict], budget: str) -> dict[str, dict]:
-    """Per row: seeds, and per suite/overall the list of success rates (one per seed).
+    """Per row: seeds, per suite/overall the list of success rates (one per seed), and
+    "raised": the overall rate of episodes that raised the task's object (seeds whose record
+    has it; results from before the milestone existed lack it).
 
     The first record of a (row, seed) counts; repeats (a parent retrained on another
     machine so its children could start) are ignored.
@@ -493,10 +496,12 @@ def aggregate(records: list[dict], budget: str) -> dict[str, dict]:
         if r["budget"] != budget or r.get("repeat") or (r["row"], r["seed"]) in seen:
             continue
         seen.add((r["row"], r["seed"]))
-        entry = rows.setdefault(r["row"], {"seeds": [], "nfe": r["nfe"], "overall": [], "devices": set(),
-                                           **{s: [] for s in SUITES}})
+        entry = rows.setdefault(r["row"], {"seeds": [], "nfe": r["nfe"], "overall": [], "raised": [],
+                                           "devices": set(), **{s: [] for s in SUITES}})
         entry["seeds"].append(r["seed"])
         entry["overall"].append(r["overall"]["rate"])
+        if "raised" in r["overall"]:
+            entry["raised"].append(r["overall"]["raised"] / r["overall"]["episodes"])
         entry["devices"].add(r["device"])
         for s in SUITES:
             if s in r["suites"]:
@@ -520,18 +525,20 @@ def rows_by_name() -> dict[str, Row]:
 
 def markdown_table(agg: dict, names: tuple[str, ...], latency: dict | None) -> str:
     by_name = rows_by_name()
-    head = "| method | NFE | latency (ms) | " + " | ".join(SUITES) + " | overall | seeds |"
+    head = "| method | NFE | latency (ms) | " + " | ".join(SUITES) + " | overall | raised | seeds |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for name in names:
         row = by_name[name]
         e = agg.get(name)
         if e is None:
             lines.append(f"| {row.label} | {row.nfe} | {latency_ms(latency, row.latency_key)} | "
-                         + " | ".join("—" for _ in SUITES) + " | — | none yet |")
+                         + " | ".join("—" for _ in SUITES) + " | — | — | none yet |")
             continue
+        # Only when every seed has it: a mean over a subset of the seeds would mislead.
+        raised = fmt_pct(e["raised"]) if len(e["raised"]) == len(e["seeds"]) else "—"
         lines.append(f"| {row.label} | {row.nfe} | {latency_ms(latency, row.latency_key)} | "
                      + " | ".join(fmt_pct(e[s]) for s in SUITES)
-                     + f" | **{fmt_pct(e['overall'])}** | {','.join(map(str, sorted(e['seeds'])))} |")
+                     + f" | **{fmt_pct(e['overall'])}** | {raised} | {','.join(map(str, sorted(e['seeds'])))} |")
     return "\n".join(lines)
 
 

@@ -145,21 +145,28 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
 # The rollout.
 
 
+OUTCOMES = ("success", "moved", "raised")  # per episode; moved / raised: Suite.milestones_from_pos
+
+
 def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, num_steps: int | None = None):
-    """jitted (params, task_ids (N,), inits, keys (N, 2)) -> success (N,) bool
-    [, frames (T, N, S, S, 3)]; ``params`` is ``rpolicy.params``. ``num_steps`` (default: the
-    longest step budget of the suite) shortens the episodes, for tests."""
+    """jitted (params, task_ids (N,), inits, keys (N, 2)) -> outcomes [, frames (T, N, S, S, 3)].
+
+    ``outcomes``: {"success", "moved", "raised"} of (N,) bool, each true if it held at any
+    step within the task's budget (moved / raised: the task's first object, see
+    ``Suite.milestones_from_pos``). ``params`` is ``rpolicy.params``. ``num_steps`` (default:
+    the longest step budget of the suite) shortens the episodes, for tests."""
     budgets = jnp.asarray([t.max_steps for t in suite.tasks], jnp.int32)
     horizon = int(num_steps or max(t.max_steps for t in suite.tasks))
     replan = rpolicy.replan_steps
 
     def rollout(params, task_ids, inits, keys):
         states = jax.vmap(suite.reset)(task_ids, inits)
+        start_pos = jax.vmap(suite.entity_pos)(states)
         pstate = rpolicy.init(task_ids, states, keys)
         n = task_ids.shape[0]
         chunk = jnp.zeros((n, replan, 7), jnp.float32)
         def body(carry, t):
-            states, pstate, chunk, success = carry
+            states, pstate, chunk, success, progress = carry
 
             def replan_fn(operand):
                 st, ps = operand
@@ -167,14 +174,17 @@ def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, 
 
             chunk, pstate = jax.lax.cond(t % replan == 0, replan_fn, lambda op: (chunk, op[1]), (states, pstate))
             states = jax.vmap(suite.step)(states, chunk[:, t % replan])
-            ok = jax.vmap(suite.success)(states) & (t < budgets[task_ids])
-            success = success | ok
+            in_budget = t < budgets[task_ids]
+            success = success | (jax.vmap(suite.success)(states) & in_budget)
+            now = jax.vmap(suite.milestones_from_pos)(jax.vmap(suite.entity_pos)(states), start_pos, task_ids)
+            progress = progress | (now & in_budget[:, None])
             frame = jax.vmap(suite.render_cameras)(states)[:, 0] if record_frames else None
-            return (states, pstate, chunk, success), frame
+            return (states, pstate, chunk, success, progress), frame
 
-        init_carry = (states, pstate, chunk, jnp.zeros((n,), bool))
-        (_, _, _, success), frames = jax.lax.scan(body, init_carry, jnp.arange(horizon))
-        return (success, frames) if record_frames else success
+        init_carry = (states, pstate, chunk, jnp.zeros((n,), bool), jnp.zeros((n, 2), bool))
+        (_, _, _, success, progress), frames = jax.lax.scan(body, init_carry, jnp.arange(horizon))
+        outcomes = {"success": success, "moved": progress[:, 0], "raised": progress[:, 1]}
+        return (outcomes, frames) if record_frames else outcomes
 
     return jax.jit(rollout)
 
@@ -220,15 +230,16 @@ def evaluate_suite(suite, rpolicy: RolloutPolicy, *, episodes_per_task: int, see
 
     task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
     rollout = make_rollout(suite, rpolicy)
-    successes = np.zeros(len(task_ids), bool)
+    outcomes = {k: np.zeros(len(task_ids), bool) for k in OUTCOMES}
     start = time.perf_counter()
     for lo in range(0, len(task_ids), chunk_size):
         hi = min(lo + chunk_size, len(task_ids))
         out = call_compiled(compiled, rollout, rpolicy.params, *_chunk_args(task_ids, flat, keys, lo, chunk_size))
-        successes[lo:hi] = np.asarray(out)[: hi - lo]
+        for k in OUTCOMES:
+            outcomes[k][lo:hi] = np.asarray(out[k])[: hi - lo]
         if progress is not None:
             progress.update(hi - lo)
-    return summarize(suite, task_ids, successes, time.perf_counter() - start)
+    return summarize(suite, task_ids, outcomes, time.perf_counter() - start)
 
 
 def _chunk_args(task_ids, flat, keys, lo: int, chunk_size: int):
@@ -272,24 +283,28 @@ def evaluate_suite_c(suite, rpolicy: RolloutPolicy | None, *, episodes_per_task:
     """
     task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
     start = time.perf_counter()
-    successes, _ = rollout_c(suite, rpolicy, task_ids, flat, keys, expert=expert)
+    outcomes, _ = rollout_c(suite, rpolicy, task_ids, flat, keys, expert=expert)
     if progress is not None:
         progress.update(len(task_ids))
-    return summarize(suite, task_ids, successes, time.perf_counter() - start)
+    return summarize(suite, task_ids, outcomes, time.perf_counter() - start)
 
 
 def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: dict, keys: np.ndarray, *,
               expert: bool = False, record_frames: bool = False):
     """Episodes (N,) on MuJoCo C physics until all succeed or the longest budget ends.
 
-    Returns success (N,) bool and, with ``record_frames``, agent-view frames (T, N, S, S, 3)
-    uint8 (else None).
+    Returns the outcomes ({"success", "moved", "raised"}: (N,) bool, as ``make_rollout``'s) and,
+    with ``record_frames``, agent-view frames (T, N, S, S, 3) uint8 (else None).
     """
     from driftjax.envs import cpu_sim  # noqa: PLC0415
 
     sim = cpu_sim.CBatch(suite, task_ids, flat)
     budgets = np.asarray([suite.tasks[t].max_steps for t in task_ids])
-    reached = cpu_sim.goal_reached_fn(suite)
+    tids = jnp.asarray(task_ids, jnp.int32)
+    start_pos = jnp.asarray(sim.privileged()["pos"])
+    # (E, 3) positions -> [success, moved, raised] (B, 3), one device call per control step.
+    outcomes_now = jax.jit(jax.vmap(lambda p, p0, tid: jnp.concatenate(
+        [jnp.all(suite.predicates_from_pos(p, tid))[None], suite.milestones_from_pos(p, p0, tid)])))
     render = cpu_sim.make_renderer(suite) if (record_frames or not expert) else None
     if expert:
         es, act = cpu_sim.expert_controller(suite, jax.random.wrap_key_data(jnp.asarray(keys)), task_ids)
@@ -297,7 +312,7 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
     else:
         proprio = cpu_sim.proprio_fn()
         replan = rpolicy.replan_steps
-    successes = np.zeros(len(task_ids), bool)
+    reached = np.zeros((len(task_ids), 3), bool)
     frames = []
     chunk = None
     for t in range(int(budgets.max())):
@@ -313,39 +328,56 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
                 chunk = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, jnp.asarray(task_ids),
                                                           jnp.asarray(keys), t))
         sim.step(chunk[:, t % replan])
-        successes |= reached(sim, task_ids) & (t < budgets)
-        if successes.all():
+        now = np.asarray(outcomes_now(jnp.asarray(sim.privileged()["pos"]), start_pos, tids))
+        reached |= now & (t < budgets)[:, None]
+        if reached[:, 0].all():
             break
-    return successes, (np.stack(frames) if record_frames else None)
+    outcomes = dict(zip(OUTCOMES, reached.T))
+    return outcomes, (np.stack(frames) if record_frames else None)
 
 
-def summarize(suite, task_ids, successes, seconds: float) -> dict:
-    """Per-task and per-suite success rates with Wilson intervals."""
+def summarize(suite, task_ids, outcomes: dict, seconds: float) -> dict:
+    """Per-task and per-suite success rates with Wilson intervals, and the episodes that
+    moved / raised the task's first object ("moved", "raised": counts)."""
+    successes = outcomes["success"]
     per_task = []
     for t, info in enumerate(suite.tasks):
-        s = successes[task_ids == t]
+        mine = task_ids == t
+        s = successes[mine]
         lo_ci, hi_ci = wilson_interval(int(s.sum()), len(s))
         per_task.append({"task": info.name, "instruction": info.instruction, "successes": int(s.sum()),
-                         "episodes": len(s), "rate": float(s.mean()), "ci95": [lo_ci, hi_ci]})
+                         "episodes": len(s), "rate": float(s.mean()), "ci95": [lo_ci, hi_ci],
+                         "moved": int(outcomes["moved"][mine].sum()), "raised": int(outcomes["raised"][mine].sum())})
     total = int(successes.sum())
     lo_ci, hi_ci = wilson_interval(total, len(successes))
     return {"suite": suite.name, "tasks": per_task, "successes": total, "episodes": len(successes),
-            "rate": total / len(successes), "ci95": [lo_ci, hi_ci], "seconds": seconds,
+            "rate": total / len(successes), "ci95": [lo_ci, hi_ci],
+            "moved": int(outcomes["moved"].sum()), "raised": int(outcomes["raised"].sum()), "seconds": seconds,
             "episodes_per_s": len(successes) / max(seconds, 1e-9)}
 
 
+def _pct(count, n) -> str:
+    return "—" if count is None else f"{100 * count / n:.0f}%"
+
+
 def format_table(results: list[dict]) -> str:
-    lines = ["| suite | task | success | 95% CI |", "| --- | --- | --- | --- |"]
+    """Markdown: success per task and suite (and overall), with the moved / raised milestones."""
+    lines = ["| suite | task | success | 95% CI | moved | raised |", "| --- | --- | --- | --- | --- | --- |"]
     for r in results:
         for t in r["tasks"]:
             lines.append(f"| {r['suite']} | {t['instruction']} | {100 * t['rate']:.1f}% ({t['successes']}/{t['episodes']}) "
-                         f"| {100 * t['ci95'][0]:.1f}–{100 * t['ci95'][1]:.1f} |")
+                         f"| {100 * t['ci95'][0]:.1f}–{100 * t['ci95'][1]:.1f} "
+                         f"| {_pct(t.get('moved'), t['episodes'])} | {_pct(t.get('raised'), t['episodes'])} |")
         lines.append(f"| **{r['suite']}** | **all tasks** | **{100 * r['rate']:.1f}%** | "
-                     f"{100 * r['ci95'][0]:.1f}–{100 * r['ci95'][1]:.1f} |")
+                     f"{100 * r['ci95'][0]:.1f}–{100 * r['ci95'][1]:.1f} "
+                     f"| {_pct(r.get('moved'), r['episodes'])} | {_pct(r.get('raised'), r['episodes'])} |")
     if len(results) > 1:
         s, n = sum(r["successes"] for r in results), sum(r["episodes"] for r in results)
         lo, hi = wilson_interval(s, n)
-        lines.append(f"| **overall** | | **{100 * s / n:.1f}%** | {100 * lo:.1f}–{100 * hi:.1f} |")
+        moved = sum(r["moved"] for r in results) if all("moved" in r for r in results) else None
+        raised = sum(r["raised"] for r in results) if all("raised" in r for r in results) else None
+        lines.append(f"| **overall** | | **{100 * s / n:.1f}%** | {100 * lo:.1f}–{100 * hi:.1f} "
+                     f"| {_pct(moved, n)} | {_pct(raised, n)} |")
     return "\n".join(lines)
 
 
@@ -362,11 +394,11 @@ def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: in
     flat = {k: v[task_ids, ep] for k, v in inits.items()}
     keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(seed + 7919), count)))
     if backend == "c":
-        success, frames = rollout_c(suite, rpolicy, task_ids, flat, keys, expert=expert, record_frames=True)
+        outcomes, frames = rollout_c(suite, rpolicy, task_ids, flat, keys, expert=expert, record_frames=True)
     else:
-        success, frames = make_rollout(suite, rpolicy, record_frames=True)(
+        outcomes, frames = make_rollout(suite, rpolicy, record_frames=True)(
             rpolicy.params, jnp.asarray(task_ids), jax.tree.map(jnp.asarray, flat), jnp.asarray(keys))
-    frames, success = np.asarray(frames), np.asarray(success)
+    frames, success = np.asarray(frames), np.asarray(outcomes["success"])
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     scale = max(2, 256 // frames.shape[2])  # small renders are upscaled so a person can see them
@@ -454,7 +486,9 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         "policy": results[0]["policy"],
         "device": jax.devices()[0].device_kind,
         "seed": seed, "replan_steps": replan_steps, "backend": backend, "episodes_per_task": episodes_per_task,
-        "suites": results, "overall": {"successes": s, "episodes": n, "rate": s / n, "ci95": list(wilson_interval(s, n))},
+        "suites": results, "overall": {"successes": s, "episodes": n, "rate": s / n, "ci95": list(wilson_interval(s, n)),
+                                       "moved": sum(r["moved"] for r in results),
+                                       "raised": sum(r["raised"] for r in results)},
         "seconds": sum(r["seconds"] for r in results),
     }
     report["episodes_per_s"] = n / max(report["seconds"], 1e-9)

@@ -86,3 +86,21 @@ def test_mjcf_follows_menagerie_numbers():
   assert m.jnt_range[7, 1] == pytest.approx(0.04)
   j1 = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "link1")
   assert m.body_mass[j1] == pytest.approx(4.970684)
+
+
+def test_milestones_track_the_task_object_only():
+    """moved: the first goal's object shifted >= 2 cm in xy; raised: lifted >= 3 cm above its
+    start. Another object moving counts for neither."""
+    import jax.numpy as jnp
+
+    suite = tt.make_suite("spatial", image_size=32)
+    task = 0
+    target = int(suite.goals[task, 0, 1])
+    other = next(i for i in range(len(suite.entities)) if i != target and suite.movable[i])
+    start = jnp.asarray(suite.nominal[task])
+    shift = lambda i, d: start.at[i].add(jnp.asarray(d))  # noqa: E731
+    m = lambda pos: tuple(bool(v) for v in suite.milestones_from_pos(pos, start, task))  # noqa: E731
+    assert m(start) == (False, False)
+    assert m(shift(target, (tt.MOVED_XY * 0.8, tt.MOVED_XY * 0.8, 0.0))) == (True, False)  # 2.26 cm diagonally
+    assert m(shift(target, (0.0, 0.01, tt.RAISED_Z + 0.001))) == (False, True)
+    assert m(shift(other, (0.1, 0.1, 0.1))) == (False, False)

@@ -23,10 +23,13 @@ def test_wilson_interval_matches_closed_forms():
 
 
 def test_report_table_has_tasks_suites_and_overall():
-    suite = {"suite": "s", "successes": 3, "episodes": 4, "rate": 0.75, "ci95": [0.3, 0.95],
-             "tasks": [{"instruction": "do it", "rate": 0.75, "successes": 3, "episodes": 4, "ci95": [0.3, 0.95]}]}
+    suite = {"suite": "s", "successes": 3, "episodes": 4, "rate": 0.75, "ci95": [0.3, 0.95], "moved": 4, "raised": 2,
+             "tasks": [{"instruction": "do it", "rate": 0.75, "successes": 3, "episodes": 4, "ci95": [0.3, 0.95],
+                        "moved": 4, "raised": 2}]}
     table = evaluate.format_table([suite, dict(suite, suite="t")])
     assert "do it" in table and "75.0% (3/4)" in table and "**overall**" in table
+    assert table.splitlines()[0].endswith("| moved | raised |")
+    assert all(line.endswith("| 100% | 50% |") for line in table.splitlines()[2:])
 
 
 @pytest.mark.gpu
@@ -46,6 +49,9 @@ def test_scripted_expert_through_the_evaluator_on_cpu(tmp_path):
     report = evaluate.evaluate_run(None, suites="spatial", episodes_per_task=3, expert=True, backend="c",
                                    out_dir=tmp_path, videos=1)
     assert report["overall"]["rate"] >= 0.9, report["suites"][0]["tasks"]
+    # every spatial task is pick-and-place: an episode that succeeds moved and raised its cube
+    for task in report["suites"][0]["tasks"]:
+        assert task["moved"] >= task["successes"] and task["raised"] >= task["successes"], task
     assert (tmp_path / "results_seed0.json").is_file() and (tmp_path / "results_seed0.md").is_file()
     # --videos on the C backend: the episode's GIF, named by outcome and instruction.
     from PIL import Image
@@ -126,7 +132,8 @@ def test_learning_curve_evaluates_every_checkpoint_like_the_evaluator(tiny_run, 
     for point in curve["points"]:
         report = evaluate.evaluate_run(tiny_run, policy=policies[point["step"]], suites="spatial",
                                        episodes_per_task=1, seed=3, out_dir=tmp_path / str(point["step"]))
-        assert point["suites"]["spatial"]["successes"] == report["suites"][0]["successes"]
+        for key in ("successes", "moved", "raised"):
+            assert point["suites"]["spatial"][key] == report["suites"][0][key], key
         assert point["overall"]["episodes"] == 10
     assert "| 100 |" in lc.markdown(curve) and "| 200 |" in lc.markdown(curve)
     with pytest.raises(SystemExit, match=r"no checkpoint at steps \[150\]; it has \[100, 200\]"):
@@ -140,6 +147,7 @@ def test_random_actions_score_near_zero_through_the_evaluator(tmp_path):
                                    out_dir=tmp_path)
     assert report["policy"] == "random actions" and report["overall"]["episodes"] == 20
     assert report["overall"]["rate"] <= 0.1, report["suites"][0]["tasks"]
+    assert report["overall"]["raised"] <= 2, report["suites"][0]["tasks"]  # random actions grasp nothing
     with pytest.raises(ValueError, match="exclusive"):
         evaluate.evaluate_run(None, expert=True, random_actions=True)
 
@@ -164,9 +172,12 @@ def test_mjx_rollout_runs_on_cpu_with_params_as_an_argument():
     rollout = evaluate.make_rollout(suite, rpolicy, num_steps=4)
     (compiled,) = compile_in_parallel([(rollout, args)])
     assert compiled is not None
-    out = np.asarray(call_compiled(compiled, rollout, *args))
-    assert out.shape == (4,) and out.dtype == bool and not out.any()  # 4 random steps reach no goal
-    np.testing.assert_array_equal(out, np.asarray(rollout(*args)))
+    out = call_compiled(compiled, rollout, *args)
+    assert set(out) == set(evaluate.OUTCOMES)
+    for key, value in out.items():
+        value = np.asarray(value)
+        assert value.shape == (4,) and value.dtype == bool and not value.any(), key  # 4 random steps reach nothing
+        np.testing.assert_array_equal(value, np.asarray(rollout(*args)[key]))
 
 
 def test_eval_throughput_benchmark_smoke(tmp_path):

@@ -31,7 +31,7 @@ def _record(row, seed, rates, budget="gpu", cell=None, **extra):
     suites = {s: {"rate": r, "successes": round(10 * r), "episodes": 10} for s, r in zip(pt.SUITES, rates)}
     overall = sum(rates) / len(rates)
     return {"budget": budget, "cell": cell or row, "row": row, "seed": seed, "nfe": 1, "device": "cpu",
-            "suites": suites, "overall": {"rate": overall}, **extra}
+            "suites": suites, "overall": {"rate": overall, "episodes": 40, "raised": round(40 * overall)}, **extra}
 
 
 @pytest.mark.parametrize("cell", list(pt.CELLS))
@@ -93,6 +93,11 @@ def test_aggregate_mean_and_sample_std_over_seeds():
     assert len(lines) == 2 + len(pt.MAIN_ROWS)
     pdtd = next(line for line in lines if line.startswith("| DriftingVLA (PDTD)"))
     assert "60.0 ± 14.1" in pdtd and "42,43" in pdtd
+    # the raised column: overall share of episodes that raised the task's object, per seed
+    assert agg["drift-pdtd"]["raised"] == pytest.approx([20 / 40, 22 / 40])
+    assert f"| {pt.fmt_pct([0.5, 0.55])} | 42,43 |" in pdtd
+    del records[1]["overall"]["raised"]  # a seed recorded before the milestone existed
+    assert "| — | 42,43 |" in pt.markdown_table(pt.aggregate(records, "gpu"), pt.MAIN_ROWS, None)
     assert "none yet" in next(line for line in lines if line.startswith("| MeanFlow"))
 
 

@@ -55,6 +55,11 @@ NULLSPACE_GAIN = 0.05
 ON_XY_TOL = 0.03
 CONTACT_Z_TOL = 0.012
 LIFT_HEIGHT = 0.10
+# Progress milestones of an episode that fails (driftjax.evaluate reports them beside
+# success): the task's first object was pushed this far in xy, or raised this far above
+# where it started (grasped and off its support).
+MOVED_XY = 0.02
+RAISED_Z = 0.03
 
 
 @struct.dataclass
@@ -316,6 +321,15 @@ class Suite:
                         [on, in_, lifted], True)
 
     return jax.vmap(one)(goals)
+
+  def milestones_from_pos(self, pos: jax.Array, start_pos: jax.Array, task_id: jax.Array) -> jax.Array:
+    """(2,) bool progress of the task's first goal object (entity ``a`` of its first goal)
+    from (E, 3) positions now and at the episode's start: [moved >= MOVED_XY in xy, raised
+    >= RAISED_Z]. A policy can score these long before it completes a task, so they show
+    learning at budgets where every success rate is still zero."""
+    target = jnp.asarray(self.goals)[task_id, 0, 1]
+    delta = pos[target] - start_pos[target]
+    return jnp.stack([jnp.linalg.norm(delta[:2]) >= MOVED_XY, delta[2] >= RAISED_Z])
 
   def success(self, state: TabletopState) -> jax.Array:
     """() bool: the conjunction of the task's goal predicates holds now."""
