@@ -111,17 +111,18 @@ def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes
             else:
                 r = evaluate.evaluate_suite(suite, rp, episodes_per_task=episodes_per_task, seed=seed,
                                             chunk_size=chunk, compiled=executable)
-            per_suite[name] = {k: r[k] for k in ("successes", "episodes", "rate", "ci95", "moved", "raised")}
+            per_suite[name] = {k: r[k] for k in ("successes", "episodes", "rate", "ci95", *evaluate.MILESTONES)}
         total = lambda key: sum(v[key] for v in per_suite.values())  # noqa: E731
         s, n = total("successes"), total("episodes")
         point = {"step": step, "suites": per_suite, "seconds": round(time.perf_counter() - t0, 2),
                  "overall": {"successes": s, "episodes": n, "rate": s / n,
                              "ci95": list(evaluate.wilson_interval(s, n)),
-                             "moved": total("moved"), "raised": total("raised")}}
+                             **{k: total(k) for k in evaluate.MILESTONES}}}
         points.append(point)
         print(f"step {step}: " + ", ".join(f"{k} {100 * v['rate']:.1f}%" for k, v in per_suite.items())
-              + f", overall {100 * s / n:.1f}% (object moved {100 * total('moved') / n:.0f}%, "
-              f"raised {100 * total('raised') / n:.0f}%; {point['seconds']:.0f} s)", flush=True)
+              + f", overall {100 * s / n:.1f}% ("
+              + ", ".join(f"{k.replace('_', ' ')} {100 * total(k) / n:.0f}%" for k in evaluate.MILESTONES)
+              + f"; {point['seconds']:.0f} s)", flush=True)
     return {
         "benchmark": "learning_curve", "run": str(run_dir), "device": jax.devices()[0].device_kind,
         "backend": backend, "method": first.method, "num_steps": num_steps, "use_ema": use_ema, "seed": seed,
@@ -132,14 +133,15 @@ def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes
 
 def markdown(curve: dict) -> str:
     names = list(curve["points"][0]["suites"])
-    lines = ["| step | " + " | ".join(names) + " | overall | 95% CI | object moved | object raised |",
-             "| ---: | " + " | ".join("---:" for _ in names) + " | ---: | --- | ---: | ---: |"]
+    marks = evaluate.MILESTONES
+    lines = ["| step | " + " | ".join(names) + " | overall | 95% CI | " + " | ".join(k.replace("_", " ") for k in marks) + " |",
+             "| ---: | " + " | ".join("---:" for _ in names) + " | ---: | --- | " + " | ".join("---:" for _ in marks) + " |"]
     for p in curve["points"]:
         o = p["overall"]
         lo, hi = o["ci95"]
         cells = " | ".join(f"{100 * p['suites'][n]['rate']:.1f}" for n in names)
         lines.append(f"| {p['step']} | {cells} | **{100 * o['rate']:.1f}** | {100 * lo:.1f}–{100 * hi:.1f} "
-                     f"| {100 * o['moved'] / o['episodes']:.0f} | {100 * o['raised'] / o['episodes']:.0f} |")
+                     "| " + " | ".join(f"{100 * o[k] / o['episodes']:.0f}" for k in marks) + " |")
     return "\n".join(lines)
 
 

@@ -145,15 +145,16 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
 # The rollout.
 
 
-OUTCOMES = ("success", "moved", "raised")  # per episode; moved / raised: Suite.milestones_from_pos
+MILESTONES = ("moved", "raised", "other_raised")  # Suite.milestones_from_pos, in its order
+OUTCOMES = ("success", *MILESTONES)  # per episode, latched over the task's step budget
 
 
 def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, num_steps: int | None = None):
     """jitted (params, task_ids (N,), inits, keys (N, 2)) -> outcomes [, frames (T, N, S, S, 3)].
 
-    ``outcomes``: {"success", "moved", "raised"} of (N,) bool, each true if it held at any
-    step within the task's budget (moved / raised: the task's first object, see
-    ``Suite.milestones_from_pos``). ``params`` is ``rpolicy.params``. ``num_steps`` (default:
+    ``outcomes``: ``OUTCOMES`` -> (N,) bool, each true if it held at any step within the
+    task's budget (the milestones: ``Suite.milestones_from_pos``). ``params`` is
+    ``rpolicy.params``. ``num_steps`` (default:
     the longest step budget of the suite) shortens the episodes, for tests."""
     budgets = jnp.asarray([t.max_steps for t in suite.tasks], jnp.int32)
     horizon = int(num_steps or max(t.max_steps for t in suite.tasks))
@@ -181,9 +182,9 @@ def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, 
             frame = jax.vmap(suite.render_cameras)(states)[:, 0] if record_frames else None
             return (states, pstate, chunk, success, progress), frame
 
-        init_carry = (states, pstate, chunk, jnp.zeros((n,), bool), jnp.zeros((n, 2), bool))
+        init_carry = (states, pstate, chunk, jnp.zeros((n,), bool), jnp.zeros((n, len(MILESTONES)), bool))
         (_, _, _, success, progress), frames = jax.lax.scan(body, init_carry, jnp.arange(horizon))
-        outcomes = {"success": success, "moved": progress[:, 0], "raised": progress[:, 1]}
+        outcomes = {"success": success, **{k: progress[:, i] for i, k in enumerate(MILESTONES)}}
         return (outcomes, frames) if record_frames else outcomes
 
     return jax.jit(rollout)
@@ -293,7 +294,7 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
               expert: bool = False, record_frames: bool = False):
     """Episodes (N,) on MuJoCo C physics until all succeed or the longest budget ends.
 
-    Returns the outcomes ({"success", "moved", "raised"}: (N,) bool, as ``make_rollout``'s) and,
+    Returns the outcomes (``OUTCOMES`` -> (N,) bool, as ``make_rollout``'s) and,
     with ``record_frames``, agent-view frames (T, N, S, S, 3) uint8 (else None).
     """
     from driftjax.envs import cpu_sim  # noqa: PLC0415
@@ -302,7 +303,7 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
     budgets = np.asarray([suite.tasks[t].max_steps for t in task_ids])
     tids = jnp.asarray(task_ids, jnp.int32)
     start_pos = jnp.asarray(sim.privileged()["pos"])
-    # (E, 3) positions -> [success, moved, raised] (B, 3), one device call per control step.
+    # (E, 3) positions -> (B, len(OUTCOMES)) in OUTCOMES' order, one device call per control step.
     outcomes_now = jax.jit(jax.vmap(lambda p, p0, tid: jnp.concatenate(
         [jnp.all(suite.predicates_from_pos(p, tid))[None], suite.milestones_from_pos(p, p0, tid)])))
     render = cpu_sim.make_renderer(suite) if (record_frames or not expert) else None
@@ -312,7 +313,7 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
     else:
         proprio = cpu_sim.proprio_fn()
         replan = rpolicy.replan_steps
-    reached = np.zeros((len(task_ids), 3), bool)
+    reached = np.zeros((len(task_ids), len(OUTCOMES)), bool)
     frames = []
     chunk = None
     for t in range(int(budgets.max())):
@@ -337,8 +338,8 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
 
 
 def summarize(suite, task_ids, outcomes: dict, seconds: float) -> dict:
-    """Per-task and per-suite success rates with Wilson intervals, and the episodes that
-    moved / raised the task's first object ("moved", "raised": counts)."""
+    """Per-task and per-suite success rates with Wilson intervals, and per milestone
+    (``MILESTONES``) the number of episodes that reached it."""
     successes = outcomes["success"]
     per_task = []
     for t, info in enumerate(suite.tasks):
@@ -347,12 +348,12 @@ def summarize(suite, task_ids, outcomes: dict, seconds: float) -> dict:
         lo_ci, hi_ci = wilson_interval(int(s.sum()), len(s))
         per_task.append({"task": info.name, "instruction": info.instruction, "successes": int(s.sum()),
                          "episodes": len(s), "rate": float(s.mean()), "ci95": [lo_ci, hi_ci],
-                         "moved": int(outcomes["moved"][mine].sum()), "raised": int(outcomes["raised"][mine].sum())})
+                         **{k: int(outcomes[k][mine].sum()) for k in MILESTONES}})
     total = int(successes.sum())
     lo_ci, hi_ci = wilson_interval(total, len(successes))
     return {"suite": suite.name, "tasks": per_task, "successes": total, "episodes": len(successes),
             "rate": total / len(successes), "ci95": [lo_ci, hi_ci],
-            "moved": int(outcomes["moved"].sum()), "raised": int(outcomes["raised"].sum()), "seconds": seconds,
+            **{k: int(outcomes[k].sum()) for k in MILESTONES}, "seconds": seconds,
             "episodes_per_s": len(successes) / max(seconds, 1e-9)}
 
 
@@ -361,23 +362,21 @@ def _pct(count, n) -> str:
 
 
 def format_table(results: list[dict]) -> str:
-    """Markdown: success per task and suite (and overall), with the moved / raised milestones."""
-    lines = ["| suite | task | success | 95% CI | moved | raised |", "| --- | --- | --- | --- | --- | --- |"]
+    """Markdown: success per task and suite (and overall), with the milestones' rates."""
+    head = ["suite", "task", "success", "95% CI", *(k.replace("_", " ") for k in MILESTONES)]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    marks = lambda r, n: " | ".join(_pct(r.get(k), n) for k in MILESTONES)  # noqa: E731
     for r in results:
         for t in r["tasks"]:
             lines.append(f"| {r['suite']} | {t['instruction']} | {100 * t['rate']:.1f}% ({t['successes']}/{t['episodes']}) "
-                         f"| {100 * t['ci95'][0]:.1f}–{100 * t['ci95'][1]:.1f} "
-                         f"| {_pct(t.get('moved'), t['episodes'])} | {_pct(t.get('raised'), t['episodes'])} |")
+                         f"| {100 * t['ci95'][0]:.1f}–{100 * t['ci95'][1]:.1f} | {marks(t, t['episodes'])} |")
         lines.append(f"| **{r['suite']}** | **all tasks** | **{100 * r['rate']:.1f}%** | "
-                     f"{100 * r['ci95'][0]:.1f}–{100 * r['ci95'][1]:.1f} "
-                     f"| {_pct(r.get('moved'), r['episodes'])} | {_pct(r.get('raised'), r['episodes'])} |")
+                     f"{100 * r['ci95'][0]:.1f}–{100 * r['ci95'][1]:.1f} | {marks(r, r['episodes'])} |")
     if len(results) > 1:
         s, n = sum(r["successes"] for r in results), sum(r["episodes"] for r in results)
         lo, hi = wilson_interval(s, n)
-        moved = sum(r["moved"] for r in results) if all("moved" in r for r in results) else None
-        raised = sum(r["raised"] for r in results) if all("raised" in r for r in results) else None
-        lines.append(f"| **overall** | | **{100 * s / n:.1f}%** | {100 * lo:.1f}–{100 * hi:.1f} "
-                     f"| {_pct(moved, n)} | {_pct(raised, n)} |")
+        total = {k: sum(r[k] for r in results) for k in MILESTONES if all(k in r for r in results)}
+        lines.append(f"| **overall** | | **{100 * s / n:.1f}%** | {100 * lo:.1f}–{100 * hi:.1f} | {marks(total, n)} |")
     return "\n".join(lines)
 
 
@@ -487,8 +486,7 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         "device": jax.devices()[0].device_kind,
         "seed": seed, "replan_steps": replan_steps, "backend": backend, "episodes_per_task": episodes_per_task,
         "suites": results, "overall": {"successes": s, "episodes": n, "rate": s / n, "ci95": list(wilson_interval(s, n)),
-                                       "moved": sum(r["moved"] for r in results),
-                                       "raised": sum(r["raised"] for r in results)},
+                                       **{k: sum(r[k] for r in results) for k in MILESTONES}},
         "seconds": sum(r["seconds"] for r in results),
     }
     report["episodes_per_s"] = n / max(report["seconds"], 1e-9)

@@ -90,17 +90,22 @@ def test_mjcf_follows_menagerie_numbers():
 
 def test_milestones_track_the_task_object_only():
     """moved: the first goal's object shifted >= 2 cm in xy; raised: lifted >= 3 cm above its
-    start. Another object moving counts for neither."""
+    start; other_raised: another object of the task lifted that far (the spatial suite's
+    second red cube). Fixtures and parked objects count for nothing."""
     import jax.numpy as jnp
 
     suite = tt.make_suite("spatial", image_size=32)
     task = 0
     target = int(suite.goals[task, 0, 1])
-    other = next(i for i in range(len(suite.entities)) if i != target and suite.movable[i])
+    other = next(i for i in range(len(suite.entities)) if i != target and suite.movable[i] and suite.active[task, i])
+    assert suite.entity_names[target] == "cube_a" and suite.entity_names[other] == "cube_b"
+    fixture = suite.entity_names.index("plate")
     start = jnp.asarray(suite.nominal[task])
     shift = lambda i, d: start.at[i].add(jnp.asarray(d))  # noqa: E731
     m = lambda pos: tuple(bool(v) for v in suite.milestones_from_pos(pos, start, task))  # noqa: E731
-    assert m(start) == (False, False)
-    assert m(shift(target, (tt.MOVED_XY * 0.8, tt.MOVED_XY * 0.8, 0.0))) == (True, False)  # 2.26 cm diagonally
-    assert m(shift(target, (0.0, 0.01, tt.RAISED_Z + 0.001))) == (False, True)
-    assert m(shift(other, (0.1, 0.1, 0.1))) == (False, False)
+    assert m(start) == (False, False, False)
+    assert m(shift(target, (tt.MOVED_XY * 0.8, tt.MOVED_XY * 0.8, 0.0))) == (True, False, False)  # 2.26 cm diagonally
+    assert m(shift(target, (0.0, 0.01, tt.RAISED_Z + 0.001))) == (False, True, False)
+    assert m(shift(other, (0.1, 0.1, 0.1))) == (False, False, True)
+    assert m(shift(other, (0.1, 0.1, tt.RAISED_Z * 0.9))) == (False, False, False)
+    assert m(shift(fixture, (0.0, 0.0, 0.1))) == (False, False, False)

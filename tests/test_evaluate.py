@@ -23,13 +23,16 @@ def test_wilson_interval_matches_closed_forms():
 
 
 def test_report_table_has_tasks_suites_and_overall():
-    suite = {"suite": "s", "successes": 3, "episodes": 4, "rate": 0.75, "ci95": [0.3, 0.95], "moved": 4, "raised": 2,
+    marks = {"moved": 4, "raised": 2, "other_raised": 1}
+    suite = {"suite": "s", "successes": 3, "episodes": 4, "rate": 0.75, "ci95": [0.3, 0.95], **marks,
              "tasks": [{"instruction": "do it", "rate": 0.75, "successes": 3, "episodes": 4, "ci95": [0.3, 0.95],
-                        "moved": 4, "raised": 2}]}
+                        **marks}]}
     table = evaluate.format_table([suite, dict(suite, suite="t")])
     assert "do it" in table and "75.0% (3/4)" in table and "**overall**" in table
-    assert table.splitlines()[0].endswith("| moved | raised |")
-    assert all(line.endswith("| 100% | 50% |") for line in table.splitlines()[2:])
+    assert table.splitlines()[0].endswith("| moved | raised | other raised |")
+    assert all(line.endswith("| 100% | 50% | 25% |") for line in table.splitlines()[2:])
+    old = {k: v for k, v in suite.items() if k not in marks}  # a report from before the milestones
+    assert evaluate.format_table([old]).splitlines()[-1].endswith("| — | — | — |")
 
 
 @pytest.mark.gpu
@@ -52,6 +55,7 @@ def test_scripted_expert_through_the_evaluator_on_cpu(tmp_path):
     # every spatial task is pick-and-place: an episode that succeeds moved and raised its cube
     for task in report["suites"][0]["tasks"]:
         assert task["moved"] >= task["successes"] and task["raised"] >= task["successes"], task
+        assert task["other_raised"] == 0, task  # the demonstrator never grabs the other cube
     assert (tmp_path / "results_seed0.json").is_file() and (tmp_path / "results_seed0.md").is_file()
     # --videos on the C backend: the episode's GIF, named by outcome and instruction.
     from PIL import Image
@@ -132,7 +136,7 @@ def test_learning_curve_evaluates_every_checkpoint_like_the_evaluator(tiny_run, 
     for point in curve["points"]:
         report = evaluate.evaluate_run(tiny_run, policy=policies[point["step"]], suites="spatial",
                                        episodes_per_task=1, seed=3, out_dir=tmp_path / str(point["step"]))
-        for key in ("successes", "moved", "raised"):
+        for key in ("successes", *evaluate.MILESTONES):
             assert point["suites"]["spatial"][key] == report["suites"][0][key], key
         assert point["overall"]["episodes"] == 10
     assert "| 100 |" in lc.markdown(curve) and "| 200 |" in lc.markdown(curve)

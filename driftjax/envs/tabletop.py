@@ -55,9 +55,9 @@ NULLSPACE_GAIN = 0.05
 ON_XY_TOL = 0.03
 CONTACT_Z_TOL = 0.012
 LIFT_HEIGHT = 0.10
-# Progress milestones of an episode that fails (driftjax.evaluate reports them beside
-# success): the task's first object was pushed this far in xy, or raised this far above
-# where it started (grasped and off its support).
+# Progress milestones of an episode (driftjax.evaluate reports them beside success): the
+# task's first object was pushed this far in xy, or raised this far above where it started
+# (grasped and off its support); or an object no goal asks to manipulate was raised.
 MOVED_XY = 0.02
 RAISED_Z = 0.03
 
@@ -323,13 +323,26 @@ class Suite:
     return jax.vmap(one)(goals)
 
   def milestones_from_pos(self, pos: jax.Array, start_pos: jax.Array, task_id: jax.Array) -> jax.Array:
-    """(2,) bool progress of the task's first goal object (entity ``a`` of its first goal)
-    from (E, 3) positions now and at the episode's start: [moved >= MOVED_XY in xy, raised
-    >= RAISED_Z]. A policy can score these long before it completes a task, so they show
-    learning at budgets where every success rate is still zero."""
-    target = jnp.asarray(self.goals)[task_id, 0, 1]
+    """(3,) bool progress from (E, 3) entity positions now and at the episode's start:
+
+      moved:        the task's first object (entity ``a`` of its first goal) is >= MOVED_XY
+                    from its start in xy;
+      raised:       that object is >= RAISED_Z above its start;
+      other_raised: a movable object of the task that no goal asks to manipulate (the
+                    other red cube of a spatial task, say) is >= RAISED_Z above its start.
+
+    A policy scores these long before it completes a task, so they show learning at budgets
+    where every success rate is still zero; other_raised tells going for the named object
+    apart from grabbing whatever is there.
+    """
+    goals = jnp.asarray(self.goals)[task_id]  # (2, 3): kind, a, b
+    target = goals[0, 1]
     delta = pos[target] - start_pos[target]
-    return jnp.stack([jnp.linalg.norm(delta[:2]) >= MOVED_XY, delta[2] >= RAISED_Z])
+    # entity a of every used goal slot (kind NONE pads a task with one goal)
+    manipulated = jnp.zeros(pos.shape[0], jnp.int32).at[goals[:, 1]].add((goals[:, 0] != tk.NONE).astype(jnp.int32)) > 0
+    others = jnp.asarray(self.active)[task_id] & jnp.asarray(self.movable) & ~manipulated
+    other_raised = jnp.any(others & (pos[:, 2] - start_pos[:, 2] >= RAISED_Z))
+    return jnp.stack([jnp.linalg.norm(delta[:2]) >= MOVED_XY, delta[2] >= RAISED_Z, other_raised])
 
   def success(self, state: TabletopState) -> jax.Array:
     """() bool: the conjunction of the task's goal predicates holds now."""
