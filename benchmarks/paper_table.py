@@ -593,7 +593,9 @@ def make_tables(args) -> int:
                     f"H = {latency['runs'][0].get('horizon')}).")
     body = "\n\n".join([
         budget_line,
-        "Success rate (%), mean ± sample std over seeds.",
+        "Success rate (%), mean ± sample std over seeds. raised: the share of all episodes (%) in which "
+        "the task's object was lifted, a progress milestone (docs/evaluate.md); — where a seed was "
+        "recorded before the milestone existed.",
         "### Methods (paper Table I)",
         markdown_table(agg, MAIN_ROWS, latency),
         "### Post-training ablation (paper Table III); post-trained rows start from the flow run "
