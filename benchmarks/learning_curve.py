@@ -167,8 +167,11 @@ def main(argv=None) -> int:
     (out / "learning_curve.json").write_text(json.dumps(curve, indent=2))
     table = markdown(curve)
     (out / "learning_curve.md").write_text(
-        f"# Learning curve of `{curve['run']}`\n\n{curve['method']}, {curve['episodes_per_task']} episodes per task, "
-        f"seed {curve['seed']}, {curve['device']} ({curve['backend']})\n\n{table}\n")
+        f"# Learning curve of `{curve['run']}`\n\n{curve['method']}"
+        + (f" (NFE = {curve['num_steps']})" if curve["num_steps"] else "")
+        + f", {curve['episodes_per_task']} episodes per task, "
+        f"seed {curve['seed']}, {curve['device']} ({curve['backend']}); success and milestones in % of "
+        f"episodes (docs/evaluate.md)\n\n{table}\n")
     print(table)
     print(f"wrote {out / 'learning_curve.json'}")
     return 0
