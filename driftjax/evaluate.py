@@ -154,8 +154,8 @@ def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, 
 
     ``outcomes``: ``OUTCOMES`` -> (N,) bool, each true if it held at any step within the
     task's budget (the milestones: ``Suite.milestones_from_pos``). ``params`` is
-    ``rpolicy.params``. ``num_steps`` (default:
-    the longest step budget of the suite) shortens the episodes, for tests."""
+    ``rpolicy.params``. ``num_steps`` (default: the longest step budget of the suite)
+    shortens the episodes, for tests."""
     budgets = jnp.asarray([t.max_steps for t in suite.tasks], jnp.int32)
     horizon = int(num_steps or max(t.max_steps for t in suite.tasks))
     replan = rpolicy.replan_steps
