@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import pathlib
@@ -149,6 +150,13 @@ MILESTONES = ("moved", "raised", "other_raised")  # Suite.milestones_from_pos, i
 OUTCOMES = ("success", *MILESTONES)  # per episode, latched over the task's step budget
 
 
+def outcomes_from_pos(suite, pos, start_pos, task_id):
+    """(len(OUTCOMES),) bool in ``OUTCOMES``' order from (E, 3) entity positions now and at
+    the episode's start; both backends latch this vector over the episode."""
+    success = jnp.all(suite.predicates_from_pos(pos, task_id))
+    return jnp.concatenate([success[None], suite.milestones_from_pos(pos, start_pos, task_id)])
+
+
 def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, num_steps: int | None = None):
     """jitted (params, task_ids (N,), inits, keys (N, 2)) -> outcomes [, frames (T, N, S, S, 3)].
 
@@ -167,7 +175,7 @@ def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, 
         n = task_ids.shape[0]
         chunk = jnp.zeros((n, replan, 7), jnp.float32)
         def body(carry, t):
-            states, pstate, chunk, success, progress = carry
+            states, pstate, chunk, reached = carry
 
             def replan_fn(operand):
                 st, ps = operand
@@ -175,16 +183,15 @@ def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, 
 
             chunk, pstate = jax.lax.cond(t % replan == 0, replan_fn, lambda op: (chunk, op[1]), (states, pstate))
             states = jax.vmap(suite.step)(states, chunk[:, t % replan])
-            in_budget = t < budgets[task_ids]
-            success = success | (jax.vmap(suite.success)(states) & in_budget)
-            now = jax.vmap(suite.milestones_from_pos)(jax.vmap(suite.entity_pos)(states), start_pos, task_ids)
-            progress = progress | (now & in_budget[:, None])
+            now = jax.vmap(functools.partial(outcomes_from_pos, suite))(
+                jax.vmap(suite.entity_pos)(states), start_pos, task_ids)
+            reached = reached | (now & (t < budgets[task_ids])[:, None])
             frame = jax.vmap(suite.render_cameras)(states)[:, 0] if record_frames else None
-            return (states, pstate, chunk, success, progress), frame
+            return (states, pstate, chunk, reached), frame
 
-        init_carry = (states, pstate, chunk, jnp.zeros((n,), bool), jnp.zeros((n, len(MILESTONES)), bool))
-        (_, _, _, success, progress), frames = jax.lax.scan(body, init_carry, jnp.arange(horizon))
-        outcomes = {"success": success, **{k: progress[:, i] for i, k in enumerate(MILESTONES)}}
+        init_carry = (states, pstate, chunk, jnp.zeros((n, len(OUTCOMES)), bool))
+        (_, _, _, reached), frames = jax.lax.scan(body, init_carry, jnp.arange(horizon))
+        outcomes = {k: reached[:, i] for i, k in enumerate(OUTCOMES)}
         return (outcomes, frames) if record_frames else outcomes
 
     return jax.jit(rollout)
@@ -303,9 +310,7 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
     budgets = np.asarray([suite.tasks[t].max_steps for t in task_ids])
     tids = jnp.asarray(task_ids, jnp.int32)
     start_pos = jnp.asarray(sim.privileged()["pos"])
-    # (E, 3) positions -> (B, len(OUTCOMES)) in OUTCOMES' order, one device call per control step.
-    outcomes_now = jax.jit(jax.vmap(lambda p, p0, tid: jnp.concatenate(
-        [jnp.all(suite.predicates_from_pos(p, tid))[None], suite.milestones_from_pos(p, p0, tid)])))
+    outcomes_now = jax.jit(jax.vmap(functools.partial(outcomes_from_pos, suite)))  # one call per control step
     render = cpu_sim.make_renderer(suite) if (record_frames or not expert) else None
     if expert:
         es, act = cpu_sim.expert_controller(suite, jax.random.wrap_key_data(jnp.asarray(keys)), task_ids)
