@@ -142,6 +142,16 @@ BUDGETS: dict[str, dict] = {
                       "train.ema_decay": 0.999, "train.log_every": 250},
         "episodes_per_task": 10, "save_every": 2000,
     },
+    # The grid's budget: 4x the `gpu` budget's steps. Chosen from the device time a session
+    # has (docs/results.md, "Running the GPU grid"): three cells train side by side at about
+    # 41 steps/s together on one H100, so a session fills about five cells and the grid of
+    # 2 seeds x 9 trained cells fits four sessions. Flow's curve at 2000-step intervals
+    # (`--keep-every 2000`) shows whether it beats the random floor by its end.
+    "gpu-8k": {
+        "overrides": {**_GPU_OVERRIDES, "train.steps": 8000, "train.warmup_steps": 300,
+                      "train.ema_decay": 0.999, "train.log_every": 250},
+        "episodes_per_task": 10, "save_every": 2000,
+    },
     # What a 2-core CPU fills in about half an hour per seed: `tiny` at 32 px, 4 demos per
     # task. Far too small to learn the tasks; it runs every cell end to end for real.
     "cpu-grid": {"overrides": _CPU_GRID_OVERRIDES, "episodes_per_task": 2},

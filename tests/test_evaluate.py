@@ -44,6 +44,12 @@ def test_scripted_expert_scores_95_percent_through_the_evaluator(name):
     result = evaluate.evaluate_suite(suite, evaluate.expert_policy(suite), episodes_per_task=10, seed=0,
                                      chunk_size=100)
     assert result["rate"] >= 0.95, result["tasks"]
+    # the milestones on the MJX path (the GPU evaluator's): the demonstrator lifts no object
+    # that its task does not name, and in a pick-and-place suite a success moved and raised
+    for task in result["tasks"]:
+        assert task["other_raised"] == 0, task
+        if name == "spatial":
+            assert task["moved"] >= task["successes"] and task["raised"] >= task["successes"], task
 
 
 def test_scripted_expert_through_the_evaluator_on_cpu(tmp_path):
