@@ -62,10 +62,10 @@ def test_every_cell_builds_a_valid_config(cell, tmp_path):
 
 
 def test_budgets_that_differ_only_in_training_share_their_dataset(tmp_path):
-    assert pt.data_dir(tmp_path, "gpu") == pt.data_dir(tmp_path, "gpu-pilot")
+    assert pt.data_dir(tmp_path, "gpu") == pt.data_dir(tmp_path, "gpu-pilot") == pt.data_dir(tmp_path, "gpu-8k")
     assert pt.data_dir(tmp_path, "gpu") != pt.data_dir(tmp_path, "cpu-grid")  # other px and demos
     assert pt.data_dir(tmp_path, "cpu-grid") != pt.data_dir(tmp_path, "cpu")  # other suites
-    assert len({pt.data_dir(tmp_path, b) for b in pt.BUDGETS}) == len(pt.BUDGETS) - 1
+    assert len({pt.data_dir(tmp_path, b) for b in pt.BUDGETS}) == len(pt.BUDGETS) - 2  # the three gpu budgets share one
 
 
 def test_unknown_cell_is_an_error():
