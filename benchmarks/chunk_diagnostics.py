@@ -15,7 +15,13 @@ reports per action channel (normalized units, valid steps only):
     at random;
   * ``sibling_spread``: std over G (averaged): how diverse the siblings are;
   * ``pdtd_energy``: the PDTD drift energy of the channel at each temperature (mean F^2
-    before normalization; zero when generated and demonstrated chunks agree in law).
+    before normalization; zero when generated and demonstrated chunks agree in law);
+  * the field's geometry, on the first G_train siblings (the run's G; 8 for other
+    methods): ``pdtd_demo_distance_ratio``, the mean sibling-to-demo over the mean
+    sibling-to-sibling distance in the channel's group, and ``pdtd_demo_weight``, the
+    demo's softmax weight among a sibling's references at each temperature; the same for
+    the single chunk-wise group (``chunk_demo_*``) for comparison. A large ratio and a
+    weight near zero mean the siblings form a tight cluster that sees mostly itself.
 
     python benchmarks/chunk_diagnostics.py --checkpoint RUN [--data DATASET] [--batch 64] [--siblings 16]
 
@@ -113,6 +119,16 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
     _, metrics = pdtd_loss(jnp.asarray(generated), jnp.asarray(demo), jnp.asarray(dim_mask), jnp.asarray(step_mask),
                            geometry="pdtd", temperatures=tuple(policy.config["drift"]["temperatures"]))
     stats["pdtd_energy"] = np.asarray(metrics["drift_energy_per_group"])[:dims].tolist()  # (D, T)
+    # The field's geometry as training sees it: the run's own number of siblings.
+    train_siblings = int(policy.config["drift"]["num_siblings"]) if policy.method == "drift" else 8
+    field_sibs = jnp.asarray(generated[:, :min(train_siblings, siblings)])
+    for geometry in ("pdtd", "chunk"):
+        _, m = pdtd_loss(field_sibs, jnp.asarray(demo), jnp.asarray(dim_mask), jnp.asarray(step_mask),
+                         geometry=geometry, temperatures=tuple(policy.config["drift"]["temperatures"]))
+        keep = slice(0, dims) if geometry == "pdtd" else slice(None)
+        stats[f"{geometry}_demo_distance_ratio"] = np.asarray(m["demo_distance_ratio_per_group"])[keep].tolist()
+        stats[f"{geometry}_demo_weight"] = np.asarray(m["demo_weight_per_group"])[keep].tolist()
+    stats["field_siblings"] = int(field_sibs.shape[1])
     return {"checkpoint": str(run_dir), "step": policy.step, "method": policy.method,
             "geometry": policy.config["drift"]["geometry"] if policy.method == "drift" else None,
             "num_steps": steps, "batch": batch, "siblings": siblings, "data": str(data),
@@ -122,10 +138,15 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
 
 def format_table(result: dict) -> str:
     keys = ("unconditional", "sibling_mean_error", "nearest_sibling", "nearest_other_demo", "sibling_spread")
-    lines = ["| channel | " + " | ".join(keys) + " | pdtd energy (per rho) |", "|---" * (len(keys) + 2) + "|"]
+    lines = ["| channel | " + " | ".join(keys) + " | pdtd energy (per rho) | demo distance ratio | demo weight (per rho) |",
+             "|---" * (len(keys) + 4) + "|"]
+    weights = lambda w: ", ".join(f"{v:.2g}" for v in w)  # noqa: E731
     for d, name in enumerate(result["channels"]):
         energy = ", ".join(f"{e:.3g}" for e in result["pdtd_energy"][d])
-        lines.append(f"| {name} | " + " | ".join(f"{result[k][d]:.3f}" for k in keys) + f" | {energy} |")
+        lines.append(f"| {name} | " + " | ".join(f"{result[k][d]:.3f}" for k in keys) + f" | {energy} | "
+                     f"{result['pdtd_demo_distance_ratio'][d]:.2f} | {weights(result['pdtd_demo_weight'][d])} |")
+    lines.append(f"| all (one chunk-wise group) |" + " |" * (len(keys) + 1) +
+                 f" {result['chunk_demo_distance_ratio'][0]:.2f} | {weights(result['chunk_demo_weight'][0])} |")
     return "\n".join(lines)
 
 

@@ -93,7 +93,12 @@ def _group_field(
     Returns:
       field: (B, G, S) V in normalised coordinates, zero where masked.
       eta: () the coordinate scale of this group.
-      stats: ``ruler`` () and ``energy`` (num_temperatures,) = mean F^2 before normalisation.
+      stats: ``ruler`` () and ``energy`` (num_temperatures,) = mean F^2 before normalisation;
+        ``demo_weight`` (num_temperatures,) the demonstration's mean softmax weight among a
+        sibling's references (near 0: the siblings mostly see each other, and the
+        attraction sits at the affinity floor); ``demo_distance_ratio`` () the mean
+        sibling-to-demonstration distance over the mean sibling-to-sibling distance (0 for
+        G = 1): far above 1 means the siblings are a tight cluster away from the demo.
     """
     num_siblings = x.shape[1]
     maskf = mask.astype(jnp.float32)
@@ -118,11 +123,23 @@ def _group_field(
     self_pairs = jnp.eye(num_siblings, num_siblings + 1, dtype=jnp.float32)
     norm_dist = norm_dist + _SELF_PENALTY * self_pairs[None]
 
+    # Diagnostics of the field's geometry (not used by the field itself).
+    to_demo = jnp.mean(dist[:, :, num_siblings], axis=1)  # (B,)
+    if num_siblings > 1:
+        off_diagonal = 1.0 - self_pairs[:, :num_siblings]
+        to_sibs_mean = jnp.sum(dist[:, :, :num_siblings] * off_diagonal, axis=(1, 2)) / jnp.sum(off_diagonal)
+        demo_distance_ratio = jnp.sum(to_demo * sample_valid) / jnp.maximum(
+            jnp.sum(to_sibs_mean * sample_valid), _RULER_FLOOR)
+    else:
+        demo_distance_ratio = jnp.zeros((), jnp.float32)
+
     x_bar = x / eta
     refs_bar = refs / eta
     field = jnp.zeros_like(x)
-    energies = []
+    energies, demo_weights = [], []
     for rho in temperatures:
+        demo_share = jax.nn.softmax(-norm_dist / rho, axis=-1)[:, :, num_siblings]  # (B, G)
+        demo_weights.append(jnp.sum(jnp.mean(demo_share, axis=1) * sample_valid) / num_valid_samples)
         coeff = affinity_coefficients(norm_dist, rho)  # (B, G, G+1)
         # F_g = sum_u coeff_gu (y_u - x_g), written without materialising the differences.
         force = jnp.einsum("bgu,bus->bgs", coeff, refs_bar)
@@ -131,7 +148,8 @@ def _group_field(
         energy = jnp.sum(force * force) / num_valid_coords
         energies.append(energy)
         field = field + force / jnp.maximum(jnp.sqrt(energy), _RMS_FLOOR)
-    return field, eta, {"ruler": ruler, "energy": jnp.stack(energies)}
+    return field, eta, {"ruler": ruler, "energy": jnp.stack(energies), "demo_weight": jnp.stack(demo_weights),
+                        "demo_distance_ratio": demo_distance_ratio}
 
 
 def drift_field(
@@ -153,7 +171,8 @@ def drift_field(
     Returns:
       field: (B, G, H, D) V (zero where masked).
       eta: (H, D) the scale of the group each coordinate belongs to.
-      stats: ``ruler`` (K,) and ``energy`` (K, num_temperatures) per group.
+      stats: per group, ``ruler`` (K,), ``energy`` (K, num_temperatures), ``demo_weight``
+        (K, num_temperatures) and ``demo_distance_ratio`` (K,) (see `_group_field`).
     """
     horizon, dims = generated.shape[-2:]
     x = _to_groups(generated, geometry)  # (K, B, G, S)
@@ -211,8 +230,12 @@ def pdtd_loss(
       loss: () float32, mean over valid (i, g, h, d) of (x_bar - sg(x_bar + V))^2.
       metrics: ``drift_energy/rho=<t>`` () mean F^2 before RMS normalisation, averaged over
         the groups that hold any valid coordinate, per temperature; ``ruler`` () the mean
-        ruler over those groups; ``ruler_per_group`` (K,) and ``drift_energy_per_group``
-        (K, num_temperatures), with K = D, 1 or H for pdtd, chunk, step.
+        ruler over those groups; ``demo_weight/rho=<t>`` () the demonstration's mean softmax
+        weight among a sibling's references and ``demo_distance_ratio`` () the mean
+        sibling-to-demo over sibling-to-sibling distance, both averaged over those groups
+        (diagnostics of the field's geometry); ``ruler_per_group`` (K,),
+        ``drift_energy_per_group`` and ``demo_weight_per_group`` (K, num_temperatures) and
+        ``demo_distance_ratio_per_group`` (K,), with K = D, 1 or H for pdtd, chunk, step.
     """
     if geometry not in GEOMETRIES:
         raise ValueError(f"geometry must be one of {GEOMETRIES}, got {geometry!r}")
@@ -257,10 +280,15 @@ def pdtd_loss(
         "ruler": jnp.sum(stats["ruler"] * group_valid) / num_groups,
         "ruler_per_group": stats["ruler"],
         "drift_energy_per_group": stats["energy"],
+        "demo_weight_per_group": stats["demo_weight"],
+        "demo_distance_ratio_per_group": stats["demo_distance_ratio"],
+        "demo_distance_ratio": jnp.sum(stats["demo_distance_ratio"] * group_valid) / num_groups,
     }
     mean_energy = jnp.sum(stats["energy"] * group_valid[:, None], axis=0) / num_groups
+    mean_demo_weight = jnp.sum(stats["demo_weight"] * group_valid[:, None], axis=0) / num_groups
     for k, rho in enumerate(temperatures):
         metrics[f"drift_energy/rho={rho:g}"] = mean_energy[k]
+        metrics[f"demo_weight/rho={rho:g}"] = mean_demo_weight[k]
     return loss, metrics
 
 

@@ -217,6 +217,44 @@ def test_metrics_report_drift_energy_per_temperature():
     assert float(near["ruler"]) < float(metrics["ruler"])
 
 
+def _demo_weight_and_ratio_float64(gen, demo, rho):
+    """The chunk group's field geometry computed directly (float64, no masks)."""
+    x = gen.reshape(gen.shape[0], gen.shape[1], -1).astype(np.float64)
+    refs = np.concatenate([x, demo.reshape(demo.shape[0], 1, -1).astype(np.float64)], axis=1)
+    dist = np.linalg.norm(x[:, :, None] - refs[:, None], axis=-1)  # (B, G, G+1)
+    sibs = x.shape[1]
+    norm = dist / dist.mean() + 100.0 * np.eye(sibs, sibs + 1)
+    logits = -norm / rho
+    share = np.exp(logits - logits.max(-1, keepdims=True))
+    share /= share.sum(-1, keepdims=True)
+    off = ~np.eye(sibs, dtype=bool)
+    ratio = dist[:, :, sibs].mean() / dist[:, :, :sibs][:, off].mean()
+    return share[:, :, sibs].mean(), ratio
+
+
+def test_field_geometry_diagnostics():
+    gen, demo = _inputs(11, sibs=8)
+    _, metrics = pdtd_loss(gen, demo, geometry="chunk", temperatures=(0.05, 0.2))
+    weight, ratio = _demo_weight_and_ratio_float64(gen, demo, 0.2)
+    _assert_close(metrics["demo_weight/rho=0.2"], weight, rtol=1e-4)
+    _assert_close(metrics["demo_distance_ratio"], ratio, rtol=1e-5)
+    assert metrics["demo_weight_per_group"].shape == (1, 2)
+    # Siblings scattered around their demo see it like any sibling; a tight cluster far
+    # from it sees almost only itself, and its ratio is large.
+    around = demo[:, None] + gen
+    far = demo[:, None] + 5.0 + 0.05 * gen
+    for geometry in GEOMETRIES:
+        _, m_around = pdtd_loss(around, demo, geometry=geometry, temperatures=(0.2,))
+        _, m_far = pdtd_loss(far, demo, geometry=geometry, temperatures=(0.2,))
+        assert 0.3 < float(m_around["demo_distance_ratio"]) < 1.5, geometry
+        assert float(m_far["demo_distance_ratio"]) > 20, geometry
+        assert float(m_around["demo_weight/rho=0.2"]) > 0.02, geometry
+        assert float(m_far["demo_weight/rho=0.2"]) < 1e-6, geometry
+    # One sibling: no sibling distances, the ratio is reported as 0.
+    _, single = pdtd_loss(gen[:, :1], demo, temperatures=(0.2,))
+    assert float(single["demo_distance_ratio"]) == 0.0
+
+
 def test_bad_arguments_raise():
     gen, demo = _inputs(0)
     with pytest.raises(ValueError, match="geometry"):

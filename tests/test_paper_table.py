@@ -187,3 +187,7 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     result = json.loads(diag.read_text())
     assert result["method"] == "flow" and result["channels"][-1] == "grip" and len(result["pdtd_energy"]) == 7
     assert all(v >= 0 for key in ("nearest_sibling", "sibling_spread", "unconditional") for v in result[key])
+    assert result["field_siblings"] == 4 and len(result["pdtd_demo_distance_ratio"]) == 7
+    assert len(result["chunk_demo_distance_ratio"]) == 1 and all(r > 0 for r in result["pdtd_demo_distance_ratio"])
+    assert all(0 <= w <= 1 for ws in result["pdtd_demo_weight"] + result["chunk_demo_weight"] for w in ws)
+    assert "one chunk-wise group" in out.stdout

@@ -1,0 +1,68 @@
+#!/bin/bash
+# One GPU session of the paper grid (docs/results.md, "Running the GPU grid").
+#
+# Runs detached from the shell that starts it, so nothing is cut at a call's time limit and
+# no cell has to resume (a resume repeats the ~2-minute train-step compile):
+#
+#   setsid nohup bash benchmarks/gpu_session.sh > /dev/null 2>&1 < /dev/null &
+#   bash benchmarks/gpu_session.sh watch 480   # wait <= 480 s, print progress, pack into $OUT
+#
+# What it runs, in order, with every program given an equal slice of the card's memory:
+#   * the GPU tests (tests marked `gpu`), beside the demo dataset's generation;
+#   * `paper_table.py run` for $CELLS x $SEEDS at $BUDGET, $JOBS at a time, no deadline,
+#     appending to $LOG/paper_grid.jsonl (copy it into docs/results/paper_grid.jsonl);
+#   * with CURVE=1, flow's learning curve (10 steps) on its checkpoints kept every 2000 steps,
+#     started as soon as flow is trained, beside the other cells' evaluations.
+# Settings (environment): BUDGET (gpu-8k), SEEDS (42), CELLS (flow,random), JOBS (2),
+# CURVE (1), GPU_TESTS (1), LOG (runs/session). `$LOG/DONE` appears when all is finished.
+set -u
+cd "$(dirname "$0")/.."
+BUDGET=${BUDGET:-gpu-8k} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=${JOBS:-2}
+CURVE=${CURVE:-1} GPU_TESTS=${GPU_TESTS:-1} LOG=${LOG:-runs/session}
+mkdir -p "$LOG"
+
+if [ "${1:-}" = watch ]; then
+  end=$((SECONDS + ${2:-480}))
+  while [ $SECONDS -lt $end ] && [ ! -f "$LOG/DONE" ]; do sleep 10; done
+  cat "$LOG/card.txt" "$LOG/session.log" 2>/dev/null
+  for f in "$LOG"/*.log runs/paper/logs/"$BUDGET"-*.log; do
+    [ -f "$f" ] && { echo "== $f"; grep -v -i "warp\|cuda_timer" "$f" | tail -8; }
+  done
+  nvidia-smi --query-gpu=name,utilization.gpu,memory.used --format=csv 2>/dev/null
+  if [ -n "${OUT:-}" ]; then
+    tar czf "$OUT/session.tgz" "$LOG" runs/paper/logs \
+      $(ls -d runs/paper/"$BUDGET"-*/metrics.jsonl runs/paper/"$BUDGET"-*/eval 2>/dev/null)
+    ls -l "$OUT"
+  fi
+  exit 0
+fi
+
+export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.18}
+note() { echo "[$(date +%T)] $*" >> "$LOG/session.log"; }
+nvidia-smi -L > "$LOG/card.txt" 2>&1
+note "start: budget $BUDGET, cells $CELLS, seeds $SEEDS, $JOBS at a time"
+if [ "$GPU_TESTS" = 1 ]; then
+  (python3 -m pytest -q -m gpu tests/test_expert.py tests/test_evaluate.py > "$LOG/gpu-tests.log" 2>&1 \
+    && note "gpu tests passed" || note "gpu tests FAILED") &
+fi
+python3 benchmarks/paper_table.py run --budget "$BUDGET" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" \
+  --keep-every 2000 --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
+GRID=$!
+if [ "$CURVE" = 1 ]; then
+  first_seed=${SEEDS%%,*}
+  run=runs/paper/$BUDGET-flow-s$first_seed
+  read -r final suites < <(python3 -c "import sys; sys.path.insert(0, 'benchmarks'); import paper_table as p; \
+print(p.BUDGETS['$BUDGET']['overrides']['train.steps'], p.budget_suites('$BUDGET'))")
+  until [ -d "$run/checkpoints/$final" ] || ! kill -0 $GRID 2>/dev/null; do sleep 5; done
+  if [ -d "$run/checkpoints/$final" ]; then
+    note "flow trained; its learning curve starts"
+    python3 benchmarks/learning_curve.py --checkpoint "$run" --suite "$suites" --num-steps 10 --episodes-per-task 10 \
+      --seed "$first_seed" --out "$LOG/curve-flow10" > "$LOG/curve-flow10.log" 2>&1 \
+      && note "curve done" || note "curve FAILED" &
+  fi
+fi
+wait $GRID && note "grid done" || note "grid: some cells failed (see $LOG/grid.log)"
+wait
+note "all done"
+touch "$LOG/DONE"
