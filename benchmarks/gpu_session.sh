@@ -12,7 +12,8 @@
 #   * `paper_table.py run` for $CELLS x $SEEDS at $BUDGET, $JOBS at a time, no deadline,
 #     appending to $LOG/paper_grid.jsonl (copy it into docs/results/paper_grid.jsonl);
 #   * with CURVE=1, flow's learning curve (10 steps) on its checkpoints kept every 2000 steps,
-#     started as soon as flow is trained, beside the other cells' evaluations.
+#     started as soon as flow is trained, beside the other cells' evaluations (every cell of
+#     the session keeps those checkpoints then: ~0.9 GB each at `small`).
 # Settings (environment): BUDGET (gpu-8k), SEEDS (42), CELLS (flow,random), JOBS (2),
 # CURVE (1), GPU_TESTS (1), LOG (runs/session). `$LOG/DONE` appears when all is finished.
 set -u
@@ -47,7 +48,7 @@ if [ "$GPU_TESTS" = 1 ]; then
     && note "gpu tests passed" || note "gpu tests FAILED") &
 fi
 python3 benchmarks/paper_table.py run --budget "$BUDGET" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" \
-  --keep-every 2000 --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
+  --keep-every "$([ "$CURVE" = 1 ] && echo 2000 || echo 0)" --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
 GRID=$!
 if [ "$CURVE" = 1 ]; then
   first_seed=${SEEDS%%,*}

@@ -22,15 +22,18 @@ plays the flow-pretrained pi0.5, then
 Every cell trains for the budget's steps, so a post-trained cell has seen twice the steps
 of a from-scratch one; the tables say so.
 
-    # GPU, one ~9-minute device call; repeat it: finished cells are skipped, cells cut at
-    # the deadline resume from their last checkpoint if the machine is still warm
-    python benchmarks/paper_table.py run --budget gpu-pilot --seeds 42 --cells flow --deadline-s 540 \\
-        --keep-every 2000 --results docs/results/paper_grid.jsonl
+    # GPU: the grid's budget; finished cells are skipped, so repeat it to continue the grid
+    # (benchmarks/gpu_session.sh runs a device session of it detached, with flow's curve)
+    python benchmarks/paper_table.py run --budget gpu-8k --seeds 42,43 --cells all --jobs 3 \\
+        --results docs/results/paper_grid.jsonl
+    # with a time limit: stop starting cells that cannot finish, kill what runs past it
+    # (cells cut at the deadline resume from their last checkpoint on the same machine)
+    python benchmarks/paper_table.py run --budget gpu-8k --seeds 42 --cells flow --deadline-s 540 ...
     # CPU smoke test of the whole pipeline (tiny model: numbers mean nothing)
     python benchmarks/paper_table.py run --budget cpu --cells flow,drift-pdtd --seeds 42 \\
         --results /tmp/grid.jsonl --runs-dir /tmp/grid
     # tables + chart
-    python benchmarks/paper_table.py table --results docs/results/paper_grid.jsonl --budget gpu \\
+    python benchmarks/paper_table.py table --results docs/results/paper_grid.jsonl --budget gpu-8k \\
         --latency docs/results/latency_methods_small64_h100.json --out docs/results.md
 
 Data: one demo dataset per data setting (generated once, seed 0, shared by every cell,
