@@ -116,15 +116,15 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
     demo, step_mask, dim_mask = np.asarray(mb["actions"]), np.asarray(mb["step_mask"]), np.asarray(mb["dim_mask"])
     dims = int(dim_mask[0].sum())
     stats = chunk_statistics(generated, demo, step_mask, dims, np.random.default_rng(seed))
-    _, metrics = pdtd_loss(jnp.asarray(generated), jnp.asarray(demo), jnp.asarray(dim_mask), jnp.asarray(step_mask),
-                           geometry="pdtd", temperatures=tuple(policy.config["drift"]["temperatures"]))
+    field_inputs = (jnp.asarray(demo), jnp.asarray(dim_mask), jnp.asarray(step_mask))
+    temperatures = tuple(policy.config["drift"]["temperatures"])
+    _, metrics = pdtd_loss(jnp.asarray(generated), *field_inputs, geometry="pdtd", temperatures=temperatures)
     stats["pdtd_energy"] = np.asarray(metrics["drift_energy_per_group"])[:dims].tolist()  # (D, T)
     # The field's geometry as training sees it: the run's own number of siblings.
     train_siblings = int(policy.config["drift"]["num_siblings"]) if policy.method == "drift" else 8
     field_sibs = jnp.asarray(generated[:, :min(train_siblings, siblings)])
     for geometry in ("pdtd", "chunk"):
-        _, m = pdtd_loss(field_sibs, jnp.asarray(demo), jnp.asarray(dim_mask), jnp.asarray(step_mask),
-                         geometry=geometry, temperatures=tuple(policy.config["drift"]["temperatures"]))
+        _, m = pdtd_loss(field_sibs, *field_inputs, geometry=geometry, temperatures=temperatures)
         keep = slice(0, dims) if geometry == "pdtd" else slice(None)
         stats[f"{geometry}_demo_distance_ratio"] = np.asarray(m["demo_distance_ratio_per_group"])[keep].tolist()
         stats[f"{geometry}_demo_weight"] = np.asarray(m["demo_weight_per_group"])[keep].tolist()

@@ -132,6 +132,10 @@ _GPU_OVERRIDES = {
     "train.steps": 2000, "train.batch_size": 64, "train.lr": 3e-4, "train.warmup_steps": 100,
     "train.end_lr_ratio": 0.05, "train.ema_decay": 0.995, "train.log_every": 100,
 }
+# The longer GPU budgets differ from `gpu` in warmup, EMA and logging, and from each other
+# only in their step count.
+_GPU_LONG_OVERRIDES = {**_GPU_OVERRIDES, "train.warmup_steps": 300, "train.ema_decay": 0.999,
+                       "train.log_every": 250}
 BUDGETS: dict[str, dict] = {
     # One GPU: `small` at 64 px, 20 demos per task (800 demos over 40 tasks), 2000 steps.
     # The session-3 pilot (docs/results.md): PDTD scored 0.15% of 2000 episodes at this
@@ -141,8 +145,7 @@ BUDGETS: dict[str, dict] = {
     # to find how many steps the flow baseline needs to clearly beat the random floor; the
     # grid's budget is then chosen from that curve.
     "gpu-pilot": {
-        "overrides": {**_GPU_OVERRIDES, "train.steps": 16_000, "train.warmup_steps": 300,
-                      "train.ema_decay": 0.999, "train.log_every": 250},
+        "overrides": {**_GPU_LONG_OVERRIDES, "train.steps": 16_000},
         "episodes_per_task": 10, "save_every": 2000,
     },
     # The grid's budget: 4x the `gpu` budget's steps. Chosen from the device time a session
@@ -151,8 +154,7 @@ BUDGETS: dict[str, dict] = {
     # 2 seeds x 9 trained cells fits four sessions. Flow's curve at 2000-step intervals
     # (`--keep-every 2000`) shows whether it beats the random floor by its end.
     "gpu-8k": {
-        "overrides": {**_GPU_OVERRIDES, "train.steps": 8000, "train.warmup_steps": 300,
-                      "train.ema_decay": 0.999, "train.log_every": 250},
+        "overrides": {**_GPU_LONG_OVERRIDES, "train.steps": 8000},
         "episodes_per_task": 10, "save_every": 2000,
     },
     # What a 2-core CPU fills in about half an hour per seed: `tiny` at 32 px, 4 demos per
