@@ -1,21 +1,24 @@
 """Does a drifting geometry keep a generator's spread when it cannot see the condition?
 
 A controlled test of the collapse seen in the CPU learning study (docs/results.md): PDTD's
-siblings form a tight cluster on the channels the network cannot yet condition on. Here
-there is no network and no simulator, only the objective. Each condition's demonstrated
-chunk is (H, D) with channel d's trajectory ``a + b * t_h`` (a, b ~ N(0, 1), t in [-1, 1]).
-The generator sees the condition's (a, b) only on the first ``--observed`` channels:
+siblings form a tight cluster on some action channels. Here there is no network and no
+simulator, only the objective. Each condition's demonstrated chunk is (H, D) with channel
+d's trajectory ``a + b * t_h`` (a, b ~ N(0, 1), t in [-1, 1]), exactly zero with probability
+``--spike``. The generator sees the condition's (a, b) only on the first ``--observed``
+channels (plus N(0, ``--obs-noise``^2) noise):
 
-    x[i, g] = mu + W z[i, g] + C c_i,   z ~ N(0, I_{H*D}),   c_i = (a, b) of observed channels
+    x[i, g] = mu + W z[i, g] + MLP(z[i, g]) + C c_i,   z ~ N(0, I_{H*D})
 
-so on the unobserved channels the best it can do is to reproduce the *marginal* law of the
-demonstrations (per-step std sqrt(1 + t_h^2)), and a generator that collapses there has
-turned into a regression onto the batch mean. Every geometry trains the same generator
-(same init, data and Adam steps) with ``driftjax.drifting.pdtd_loss``; the script reports,
-per channel kind, the generated std over siblings against the demonstrations' std, and the
-field's demo distance ratio at the end.
+(the MLP only with ``--hidden`` > 0). On the unobserved channels the best it can do is to
+reproduce the demonstrations' *marginal* law; a generator that collapses there has turned
+into a point estimate. With ``--data DIR`` the demonstrations are instead the normalized
+chunks of a LeRobot dataset and the generator sees nothing of the condition. Every geometry
+trains the same generator (same init, data and Adam steps) with
+``driftjax.drifting.pdtd_loss``. The script prints, per channel, the sibling std against the
+demonstrations' std and the PDTD field's demo distance ratio, and writes JSON with ``--out``.
 
-    python benchmarks/field_toy.py [--steps 3000] [--siblings 8] [--out docs/results/field_toy.json]
+    python benchmarks/field_toy.py [--spike 0.5] [--observed 0] [--hidden 256] [--out FILE]
+    python benchmarks/field_toy.py --data DATASET [--norm-stats RUN/norm_stats.json] --hidden 256
 """
 
 from __future__ import annotations
@@ -194,7 +197,8 @@ def main() -> None:
     parser.add_argument("--siblings", type=int, default=8)
     parser.add_argument("--horizon", type=int, default=10)
     parser.add_argument("--dims", type=int, default=7)
-    parser.add_argument("--observed", type=int, default=3, help="channels whose (a, b) the generator sees")
+    parser.add_argument("--observed", type=int, default=None,
+                        help="channels whose (a, b) the generator sees (default 3; none with --data)")
     parser.add_argument("--spike", type=float, default=0.0,
                         help="probability that a channel's demonstrated trajectory is exactly zero")
     parser.add_argument("--obs-noise", type=float, default=0.0,
@@ -209,8 +213,16 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=pathlib.Path, default=None)
     args = parser.parse_args()
+    if args.data and (args.observed or args.spike or args.obs_noise):
+        parser.error("--data: the generator sees nothing of the condition; drop --observed, --spike, --obs-noise")
+    args.observed = 3 if args.observed is None else args.observed
     if not 0 <= args.observed <= args.dims:
         parser.error(f"--observed must be in [0, {args.dims}]")
+    if not 0.0 <= args.spike < 1.0 or args.obs_noise < 0:
+        parser.error("--spike must be in [0, 1) and --obs-noise >= 0")
+    unknown = set(args.geometries.split(",")) - set(drifting.GEOMETRIES)
+    if unknown:
+        parser.error(f"unknown geometries {sorted(unknown)}; choose from {drifting.GEOMETRIES}")
 
     pool = None
     if args.data:
