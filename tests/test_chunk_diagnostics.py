@@ -1,17 +1,11 @@
 """benchmarks/chunk_diagnostics.py: the per-channel statistics behave as documented."""
 
-import importlib.util
-import pathlib
-import sys
-
 import numpy as np
 import pytest
 
-SCRIPT = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "chunk_diagnostics.py"
-spec = importlib.util.spec_from_file_location("chunk_diagnostics", SCRIPT)
-cd = importlib.util.module_from_spec(spec)
-sys.modules["chunk_diagnostics"] = cd
-spec.loader.exec_module(cd)
+from tests.benchmark_scripts import load_benchmark
+
+cd = load_benchmark("chunk_diagnostics")
 
 
 def _demo(rng, b=32, h=10, d=4):

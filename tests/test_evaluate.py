@@ -6,6 +6,7 @@ import pathlib
 import pytest
 
 from driftjax import evaluate
+from tests.benchmark_scripts import load_benchmark
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -117,16 +118,13 @@ def test_learning_curve_evaluates_every_checkpoint_like_the_evaluator(tiny_run, 
     step's params (the rollouts are built once, only the params change) and scoring what
     `evaluate_run` reports for that step on the same episodes; a missing step is an error
     that lists the real ones."""
-    import importlib.util
 
     import jax
     import numpy as np
 
     from driftjax.runtime import load_policy
 
-    spec = importlib.util.spec_from_file_location("learning_curve", ROOT / "benchmarks" / "learning_curve.py")
-    lc = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(lc)
+    lc = load_benchmark("learning_curve")
 
     def checksum(params):
         return float(sum(np.abs(np.asarray(x, np.float64)).sum() for x in jax.tree.leaves(params)))

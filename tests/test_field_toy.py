@@ -1,26 +1,13 @@
 """benchmarks/field_toy.py: the objective-only test of a drifting geometry's calibration."""
 
 import argparse
-import importlib.util
-import pathlib
-import sys
 
 import jax
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "benchmarks" / "field_toy.py"
+from tests.benchmark_scripts import load_benchmark
 
-
-def _load():
-    spec = importlib.util.spec_from_file_location("field_toy", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["field_toy"] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-ft = _load()
+ft = load_benchmark("field_toy")
 
 
 def _args(**overrides):

@@ -1,6 +1,5 @@
 """benchmarks/paper_table.py: grid cells, aggregation over seeds, and one real CPU run."""
 
-import importlib.util
 import json
 import os
 import pathlib
@@ -10,21 +9,14 @@ import sys
 
 import pytest
 
+from tests.benchmark_scripts import load_benchmark
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "paper_table.py"
 # Scripts under benchmarks/ import driftjax from this checkout, installed or not.
 ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
 
-
-def _load():
-    spec = importlib.util.spec_from_file_location("paper_table", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["paper_table"] = mod  # dataclasses look their module up while the class is built
-    spec.loader.exec_module(mod)
-    return mod
-
-
-pt = _load()
+pt = load_benchmark("paper_table")
 
 
 def _record(row, seed, rates, budget="gpu", cell=None, **extra):

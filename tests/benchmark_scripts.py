@@ -1,0 +1,18 @@
+"""Imports a script under benchmarks/ as a module, for the tests of its functions."""
+
+import importlib.util
+import pathlib
+import sys
+from types import ModuleType
+
+BENCHMARKS = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str) -> ModuleType:
+    """benchmarks/<name>.py as the module ``name``, registered in ``sys.modules`` (dataclasses
+    look their module up there while a class is built)."""
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
