@@ -61,13 +61,14 @@ def load_demo_pool(data: pathlib.Path, norm_stats: pathlib.Path | None, horizon:
     # One pass at most, in random order; a short last batch is kept.
     loader = DataLoader(LeRobotDataset(data), batch_size=256, horizon=horizon, seed=0, image_size=8,
                         norm_stats=stats, prefetch=0, cache_images=False, drop_last=False, num_epochs=1)
-    chunks = []
+    chunks, total = [], 0
     try:
         for batch in loader:
             dims = int(batch["dim_mask"][0].sum())
             full = batch["step_mask"].all(axis=1)
             chunks.append(batch["actions"][full][:, :, :dims])
-            if sum(len(c) for c in chunks) >= count:
+            total += len(chunks[-1])
+            if total >= count:
                 break
     finally:
         loader.close()
