@@ -25,7 +25,7 @@ import optax
 from driftjax import checkpoint as ckpt_lib
 from driftjax import configlib, inputs, models, objectives, sharding
 from driftjax.compile_cache import enable_compilation_cache
-from driftjax.data import DataLoader, LeRobotDataset, NormStats, save_norm_stats
+from driftjax.data import DataLoader, LeRobotDataset, NormStats, load_norm_stats, save_norm_stats
 
 
 class TrainingError(RuntimeError):
@@ -187,6 +187,38 @@ def load_run_params(run_dir: pathlib.Path, model_config, mesh):
     finally:
         checkpointer.close()
     return restored["ema_params"]
+
+
+def parent_data_warning(init_from: str, data_path, norm_stats: NormStats) -> str | None:
+    """Why post-training from ``init_from`` on ``data_path`` may be wrong, or None.
+
+    A driftjax run's weights were fitted to inputs and targets scaled by its own norm stats.
+    A child run that normalizes with other stats (other demonstrations; note that the
+    generated demo path's default ends in ``-s{seed}``, so a child with another seed makes
+    new ones) feeds those weights differently scaled states and actions, and nothing else
+    would say so. Compares every feature's q01/q99 (the quantile scaling's two ends).
+    """
+    parent = pathlib.Path(init_from) if init_from else None
+    if parent is None or not (parent / "norm_stats.json").is_file():
+        return None  # fresh init, or openpi params (their stats are not ours to check)
+    theirs = load_norm_stats(parent / "norm_stats.json")
+    gaps = {}
+    for name in sorted(set(theirs.features) | set(norm_stats.features)):
+        if name not in theirs or name not in norm_stats or theirs[name].dim != norm_stats[name].dim:
+            gaps[name] = float("inf")
+            continue
+        a, b = theirs[name], norm_stats[name]
+        gaps[name] = float(max(np.max(np.abs(a.q01 - b.q01)), np.max(np.abs(a.q99 - b.q99))))
+    if max(gaps.values(), default=0.0) <= 1e-6:
+        return None
+    try:
+        parent_data = json.loads((parent / "config.json").read_text())["data"]["path"]
+    except (OSError, KeyError, ValueError):
+        parent_data = ""
+    worst = ", ".join(f"{k} {v:.3g}" for k, v in gaps.items() if v > 1e-6)
+    hint = f" To post-train on the parent's demonstrations pass --config.data.path={parent_data}." if parent_data else ""
+    return (f"warning: init.from={parent} was normalized with other stats than this run's data {data_path} "
+            f"(largest q01/q99 gap: {worst}), so its weights will see rescaled states and actions.{hint}")
 
 
 # --------------------------------------------------------------------------------------
@@ -400,6 +432,8 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
         process_count=jax.process_count(),
     )
     norm_stats = loader.norm_stats
+    if is_main and meta is None and (warning := parent_data_warning(config.init["from"], data_path, norm_stats)):
+        print(warning, file=sys.stderr, flush=True)
     if meta:
         loader.load_state_dict(meta["data_position"])
     tokenizer = models.tokenizer.get_tokenizer(config.data.tokenizer, config.data.tokenizer_path or None)

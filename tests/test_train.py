@@ -63,6 +63,23 @@ def test_config_names_paths_and_overrides():
     assert libero.model.preset == "pi05" and libero.drift.num_siblings == 8 and libero.init["from"] == "/x"
 
 
+def test_post_training_on_other_demonstrations_warns(dataset, tmp_path):
+    from driftjax.data import LeRobotDataset, compute_norm_stats, save_norm_stats
+    from driftjax.data.normalize import FeatureStats, NormStats
+
+    stats = compute_norm_stats(LeRobotDataset(dataset))
+    parent = tmp_path / "parent"
+    save_norm_stats(stats, parent / "norm_stats.json")
+    (parent / "config.json").write_text('{"data": {"path": "data/parents-demos"}}')
+    assert train.parent_data_warning("", dataset, stats) is None  # fresh init
+    assert train.parent_data_warning(str(parent), dataset, stats) is None  # same demonstrations
+    a = stats["actions"]
+    shifted = NormStats({**stats.features, "actions": FeatureStats(a.mean, a.std, a.q01, a.q99 + 0.5)})
+    warning = train.parent_data_warning(str(parent), "data/other", shifted)
+    assert "gap: actions 0.5)" in warning  # state matches, so only actions is named
+    assert "--config.data.path=data/parents-demos" in warning
+
+
 def test_config_errors_name_the_valid_keys():
     with pytest.raises(configlib.ConfigError, match=r"train\.steps"):
         configlib.parse_config_args(["--config", "tiny", "--config.train.stpes=5"])
