@@ -212,8 +212,9 @@ def parent_data_warning(init_from: str, data_path, norm_stats: NormStats) -> str
     if max(gaps.values(), default=0.0) <= 1e-6:
         return None
     try:
-        parent_data = json.loads((parent / "config.json").read_text())["data"]["path"]
-    except (OSError, KeyError, ValueError):
+        parent_config = ml_collections.ConfigDict(json.loads((parent / "config.json").read_text()))
+        parent_data = parent_config.data.path or default_demo_path(parent_config, parent_config.model.image_size)
+    except (OSError, KeyError, AttributeError, ValueError):
         parent_data = ""
     worst = ", ".join(f"{k} {v:.3g}" for k, v in gaps.items() if v > 1e-6)
     hint = f" To post-train on the parent's demonstrations pass --config.data.path={parent_data}." if parent_data else ""

@@ -78,6 +78,11 @@ def test_post_training_on_other_demonstrations_warns(dataset, tmp_path):
     warning = train.parent_data_warning(str(parent), "data/other", shifted)
     assert "gap: actions 0.5)" in warning  # state matches, so only actions is named
     assert "--config.data.path=data/parents-demos" in warning
+    # A parent that generated its demos at the default path: the hint names that path.
+    (parent / "config.json").write_text('{"seed": 42, "model": {"image_size": 32}, "data": {"path": "", '
+                                        '"generate_suites": "spatial", "generate_episodes_per_task": 20}}')
+    warning = train.parent_data_warning(str(parent), "data/other", shifted)
+    assert warning.endswith("--config.data.path=data/tabletop-spatial-32px-20demos-s42.")
 
 
 def test_config_errors_name_the_valid_keys():
