@@ -25,7 +25,7 @@ import optax
 from driftjax import checkpoint as ckpt_lib
 from driftjax import configlib, inputs, models, objectives, sharding
 from driftjax.compile_cache import enable_compilation_cache
-from driftjax.data import DataLoader, LeRobotDataset, NormStats, load_norm_stats, save_norm_stats
+from driftjax.data import DataLoader, LeRobotDataset, NormStats, save_norm_stats
 
 
 class TrainingError(RuntimeError):
@@ -140,15 +140,19 @@ def scalar_metrics(metrics: dict) -> dict[str, float]:
 # Parameters from another checkpoint.
 
 
+def is_driftjax_run(source: str) -> bool:
+    """Whether ``init.from`` names a driftjax run directory (else: nothing, or openpi params)."""
+    return bool(source) and (pathlib.Path(source) / "checkpoints").is_dir()
+
+
 def initial_params(config, model_config, key, mesh, param_sh):
     """Fresh params, or params taken from ``init.from`` (a driftjax run or openpi params)."""
     init = jax.jit(lambda k: models.init_params(model_config, k, method=config.method), out_shardings=param_sh)
     source = config.init["from"]
     if not source:
         return init(key)
-    source = pathlib.Path(source)
-    if (source / "checkpoints").is_dir():
-        params = load_run_params(source, model_config, mesh)
+    if is_driftjax_run(source):
+        params = load_run_params(pathlib.Path(source), model_config, mesh)
     else:
         try:
             from driftjax.models import pretrained  # openpi / PaliGemma checkpoints
@@ -189,19 +193,18 @@ def load_run_params(run_dir: pathlib.Path, model_config, mesh):
     return restored["ema_params"]
 
 
-def parent_data_warning(init_from: str, data_path, norm_stats: NormStats) -> str | None:
-    """Why post-training from ``init_from`` on ``data_path`` may be wrong, or None.
+def parent_data_warning(parent_meta: dict, data_path, norm_stats: NormStats) -> str | None:
+    """Why post-training from the run whose checkpoint metadata is ``parent_meta`` may be
+    wrong (a phrase that follows the run's name), or None.
 
-    A driftjax run's weights were fitted to inputs and targets scaled by its own norm stats.
-    A child run that normalizes with other stats (other demonstrations; note that the
-    generated demo path's default ends in ``-s{seed}``, so a child with another seed makes
-    new ones) feeds those weights differently scaled states and actions, and nothing else
-    would say so. Compares every feature's q01/q99 (the quantile scaling's two ends).
+    A driftjax run's weights were fitted to inputs and targets scaled by its own norm stats
+    (kept in its checkpoint). A child run that normalizes with other stats (other
+    demonstrations; the generated demo path's default ends in ``-s{seed}``, so a child with
+    another seed makes new ones) feeds those weights differently scaled states and actions,
+    and nothing else would say so. Compares every feature's q01/q99 (the quantile scaling's
+    two ends).
     """
-    parent = pathlib.Path(init_from) if init_from else None
-    if parent is None or not (parent / "norm_stats.json").is_file():
-        return None  # fresh init, or openpi params (their stats are not ours to check)
-    theirs = load_norm_stats(parent / "norm_stats.json")
+    theirs = NormStats.from_json(parent_meta["norm_stats"])
     gaps = {}
     for name in sorted(set(theirs.features) | set(norm_stats.features)):
         if name not in theirs or name not in norm_stats or theirs[name].dim != norm_stats[name].dim:
@@ -212,13 +215,13 @@ def parent_data_warning(init_from: str, data_path, norm_stats: NormStats) -> str
     if max(gaps.values(), default=0.0) <= 1e-6:
         return None
     try:
-        parent_config = ml_collections.ConfigDict(json.loads((parent / "config.json").read_text()))
+        parent_config = ml_collections.ConfigDict(parent_meta["config"])
         parent_data = parent_config.data.path or default_demo_path(parent_config, parent_config.model.image_size)
-    except (OSError, KeyError, AttributeError, ValueError):
+    except (KeyError, AttributeError):
         parent_data = ""
     worst = ", ".join(f"{k} {v:.3g}" for k, v in gaps.items() if v > 1e-6)
     hint = f" To post-train on the parent's demonstrations pass --config.data.path={parent_data}." if parent_data else ""
-    return (f"warning: init.from={parent} was normalized with other stats than this run's data {data_path} "
+    return (f"was normalized with other stats than this run's data {data_path} "
             f"(largest q01/q99 gap: {worst}), so its weights will see rescaled states and actions.{hint}")
 
 
@@ -433,8 +436,10 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
         process_count=jax.process_count(),
     )
     norm_stats = loader.norm_stats
-    if is_main and meta is None and (warning := parent_data_warning(config.init["from"], data_path, norm_stats)):
-        print(warning, file=sys.stderr, flush=True)
+    parent = config.init["from"]
+    if is_main and meta is None and is_driftjax_run(parent):
+        if warning := parent_data_warning(ckpt_lib.load_run_meta(parent), data_path, norm_stats):
+            print(f"warning: init.from={parent} {warning}", file=sys.stderr, flush=True)
     if meta:
         loader.load_state_dict(meta["data_position"])
     tokenizer = models.tokenizer.get_tokenizer(config.data.tokenizer, config.data.tokenizer_path or None)

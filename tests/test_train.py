@@ -64,24 +64,23 @@ def test_config_names_paths_and_overrides():
 
 
 def test_post_training_on_other_demonstrations_warns(dataset, tmp_path):
-    from driftjax.data import LeRobotDataset, compute_norm_stats, save_norm_stats
+    from driftjax.data import LeRobotDataset, compute_norm_stats
     from driftjax.data.normalize import FeatureStats, NormStats
 
     stats = compute_norm_stats(LeRobotDataset(dataset))
-    parent = tmp_path / "parent"
-    save_norm_stats(stats, parent / "norm_stats.json")
-    (parent / "config.json").write_text('{"data": {"path": "data/parents-demos"}}')
-    assert train.parent_data_warning("", dataset, stats) is None  # fresh init
-    assert train.parent_data_warning(str(parent), dataset, stats) is None  # same demonstrations
+    # A parent run's checkpoint metadata, as `checkpoint.load_run_meta` returns it.
+    parent = {"norm_stats": stats.to_json(), "config": {"data": {"path": "data/parents-demos"}}}
+    assert not train.is_driftjax_run("") and not train.is_driftjax_run(str(tmp_path))  # fresh init: no parent
+    assert train.parent_data_warning(parent, dataset, stats) is None  # same demonstrations
     a = stats["actions"]
     shifted = NormStats({**stats.features, "actions": FeatureStats(a.mean, a.std, a.q01, a.q99 + 0.5)})
-    warning = train.parent_data_warning(str(parent), "data/other", shifted)
+    warning = train.parent_data_warning(parent, "data/other", shifted)
     assert "gap: actions 0.5)" in warning  # state matches, so only actions is named
     assert "--config.data.path=data/parents-demos" in warning
     # A parent that generated its demos at the default path: the hint names that path.
-    (parent / "config.json").write_text('{"seed": 42, "model": {"image_size": 32}, "data": {"path": "", '
-                                        '"generate_suites": "spatial", "generate_episodes_per_task": 20}}')
-    warning = train.parent_data_warning(str(parent), "data/other", shifted)
+    parent["config"] = {"seed": 42, "model": {"image_size": 32},
+                        "data": {"path": "", "generate_suites": "spatial", "generate_episodes_per_task": 20}}
+    warning = train.parent_data_warning(parent, "data/other", shifted)
     assert warning.endswith("--config.data.path=data/tabletop-spatial-32px-20demos-s42.")
 
 
