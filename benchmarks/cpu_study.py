@@ -1,0 +1,152 @@
+"""The CPU learning study's tables over training seeds, from its learning-curve files.
+
+Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
+and evaluated on the same 100 spatial episodes by `benchmarks/learning_curve.py`, which
+wrote one JSON per run. This script reads those files at one checkpoint step per policy
+and prints, per policy, every seed's counts and their sum, then the paper's five claims as
+two-proportion z-tests on the summed counts. Nothing is recomputed: it only tabulates.
+
+    PYTHONPATH=. python benchmarks/cpu_study.py                    # docs/results/cpu_learning_spatial
+    PYTHONPATH=. python benchmarks/cpu_study.py --dir D --out study.json
+
+Counts are success / moved / raised / other raised (the evaluator's milestones: moved or
+raised the named cube, raised another). The z values treat every episode as independent;
+the seeds share their 100 initial states, so they overstate the evidence somewhat.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import pathlib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+DEFAULT_DIR = ROOT / "docs" / "results" / "cpu_learning_spatial"
+MILESTONES = ("successes", "moved", "raised", "other_raised")
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    key: str
+    label: str
+    step: int  # the checkpoint compared: 8000 from scratch, 4000 of post-training
+    files: dict[int, str]  # training seed -> learning-curve file in the study's folder
+
+
+def _seeds(stem: str, first: str | None = None) -> dict[int, str]:
+    """Seed 42's file predates the seed suffix for most policies: `first` names it."""
+    return {42: first or f"{stem}_s42.json", 43: f"{stem}_s43.json", 44: f"{stem}_s44.json"}
+
+
+POLICIES = (
+    Policy("flow-10", "pi0.5 flow, 10 steps", 8000, _seeds("curve_flow10", "curve_flow10.json")),
+    Policy("flow-1", "pi0.5 flow, 1 step", 8000, _seeds("curve_flow1", "curve_flow1.json")),
+    Policy("meanflow", "MeanFlow, 1 step", 8000, _seeds("curve_meanflow", "curve_meanflow.json")),
+    Policy("snapflow", "SnapFlow, 1 step", 8000, _seeds("curve_snapflow", "curve_snapflow.json")),
+    Policy("drift-pdtd", "DriftingVLA (PDTD), G = 8", 8000,
+           _seeds("curve_drift_pdtd_g8", "curve_drift_pdtd_g8.json")),
+    Policy("drift-chunk", "chunk-wise drifting, G = 8", 8000,
+           _seeds("curve_drift_chunk_g8", "curve_drift_chunk_g8.json")),
+    Policy("drift-step", "step-wise drifting, G = 8", 8000, _seeds("curve_drift_step_g8")),
+    Policy("post-fresh", "from flow: fresh expert, joint update, +4000", 4000,
+           _seeds("curve_post_fresh_g8", "curve_post_fresh_g8.json")),
+    Policy("warm-start", "from flow: flow expert kept, +4000", 4000,
+           _seeds("curve_warm_start_g8", "curve_warm_start_g8.json")),
+    Policy("expert-only", "from flow: fresh expert, backbone frozen, +4000", 4000,
+           _seeds("curve_expert_only_g8", "curve_expert_only_g8.json")),
+)
+
+# The paper's claims as (claim, policy expected better, policy expected worse).
+CLAIMS = (
+    ("1: one-step PDTD matches or beats flow-10", "drift-pdtd", "flow-10"),
+    ("2: naive one-step flow loses to flow-10", "flow-10", "flow-1"),
+    ("3: PDTD beats chunk-wise drifting", "drift-pdtd", "drift-chunk"),
+    ("3: PDTD beats step-wise drifting", "drift-pdtd", "drift-step"),
+    ("4: a fresh expert beats a warm-started one", "post-fresh", "warm-start"),
+    ("5: a joint update beats a frozen backbone", "post-fresh", "expert-only"),
+)
+
+
+def counts_at(curve: dict, step: int, source: str = "curve") -> dict[str, int]:
+    """The overall milestone counts of one learning-curve JSON at `step`, with `episodes`."""
+    for point in curve["points"]:
+        if point["step"] == step:
+            overall = point["overall"]
+            return {"episodes": overall["episodes"], **{m: overall[m] for m in MILESTONES}}
+    have = [p["step"] for p in curve["points"]]
+    raise ValueError(f"{source} has no checkpoint step {step} (it has {have})")
+
+
+def read_study(folder: pathlib.Path, policies=POLICIES) -> dict[str, dict[int, dict[str, int]]]:
+    """policy key -> seed -> counts, for every curve file present (absent seeds are left out)."""
+    study = {}
+    for policy in policies:
+        study[policy.key] = {}
+        for seed, name in policy.files.items():
+            path = folder / name
+            if path.is_file():
+                study[policy.key][seed] = counts_at(json.loads(path.read_text()), policy.step, str(path))
+    return study
+
+
+def total(per_seed: dict[int, dict[str, int]]) -> dict[str, int]:
+    keys = ("episodes", *MILESTONES)
+    return {k: sum(c[k] for c in per_seed.values()) for k in keys}
+
+
+def two_proportion_z(hits_a: int, n_a: int, hits_b: int, n_b: int) -> float:
+    """z of (hits_a / n_a - hits_b / n_b) under the pooled null; 0 where both are 0 or all."""
+    pooled = (hits_a + hits_b) / (n_a + n_b)
+    var = pooled * (1 - pooled) * (1 / n_a + 1 / n_b)
+    return 0.0 if var == 0 else (hits_a / n_a - hits_b / n_b) / math.sqrt(var)
+
+
+def _fmt(c: dict[str, int]) -> str:
+    return " / ".join(str(c[m]) for m in MILESTONES)
+
+
+def markdown(study, policies=POLICIES) -> str:
+    seeds = sorted({s for p in policies for s in p.files})
+    lines = [
+        "| policy | step | " + " | ".join(f"seed {s}" for s in seeds) + " | all seeds | episodes |",
+        "| --- | ---: | " + " | ".join("---" for _ in seeds) + " | --- | ---: |",
+    ]
+    for p in policies:
+        per_seed = study[p.key]
+        if not per_seed:
+            continue
+        cells = [_fmt(per_seed[s]) if s in per_seed else "—" for s in seeds]
+        t = total(per_seed)
+        lines.append(f"| {p.label} | {p.step} | " + " | ".join(cells) + f" | **{_fmt(t)}** | {t['episodes']} |")
+    lines += ["", "| claim | expected better | expected worse | success | moved | raised | seeds |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for claim, better, worse in CLAIMS:
+        shared = sorted(set(study.get(better, {})) & set(study.get(worse, {})))
+        if not shared:
+            continue
+        a = total({s: study[better][s] for s in shared})
+        b = total({s: study[worse][s] for s in shared})
+        cols = [f"{a[m]} vs {b[m]} (z = {two_proportion_z(a[m], a['episodes'], b[m], b['episodes']):+.1f})"
+                for m in ("successes", "moved", "raised")]
+        lines.append(f"| {claim} | {better} | {worse} | " + " | ".join(cols) + f" | {','.join(map(str, shared))} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dir", type=pathlib.Path, default=DEFAULT_DIR, help="the study's curve files")
+    parser.add_argument("--out", type=pathlib.Path, help="also write the counts as JSON here")
+    args = parser.parse_args(argv)
+    if not args.dir.is_dir():
+        raise SystemExit(f"no such folder: {args.dir}")
+    study = read_study(args.dir)
+    print(markdown(study))
+    if args.out:
+        args.out.write_text(json.dumps({k: {str(s): c for s, c in v.items()} for k, v in study.items()}, indent=1))
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""benchmarks/cpu_study.py: the CPU learning study's tables over seeds."""
+
+import json
+import math
+
+import pytest
+
+from tests.benchmark_scripts import load_benchmark
+
+cs = load_benchmark("cpu_study")
+
+
+def _curve(points):
+    """A learning-curve JSON as benchmarks/learning_curve.py writes it, at the given
+    {step: (successes, moved, raised, other_raised)}."""
+    def overall(c):
+        return dict(zip(("successes", "moved", "raised", "other_raised"), c), episodes=100, rate=c[0] / 100)
+    return {"benchmark": "learning_curve", "points": [
+        {"step": step, "overall": overall(c), "suites": {"spatial": overall(c)}} for step, c in points.items()]}
+
+
+def test_counts_are_read_at_the_policy_step_and_summed_over_present_seeds(tmp_path):
+    a = cs.Policy("a", "policy a", 8000, {42: "a42.json", 43: "a43.json", 44: "a44.json"})
+    b = cs.Policy("b", "policy b", 4000, {42: "b42.json", 43: "b43.json"})
+    (tmp_path / "a42.json").write_text(json.dumps(_curve({4000: (9, 9, 9, 9), 8000: (1, 20, 5, 0)})))
+    (tmp_path / "a43.json").write_text(json.dumps(_curve({8000: (2, 30, 6, 1)})))
+    (tmp_path / "b42.json").write_text(json.dumps(_curve({4000: (0, 10, 1, 0)})))
+    study = cs.read_study(tmp_path, (a, b))
+    assert sorted(study["a"]) == [42, 43] and sorted(study["b"]) == [42]  # seed 44 absent: left out
+    assert cs.total(study["a"]) == {"episodes": 200, "successes": 3, "moved": 50, "raised": 11, "other_raised": 1}
+    table = cs.markdown(study, (a, b))
+    assert "| policy a | 8000 | 1 / 20 / 5 / 0 | 2 / 30 / 6 / 1 | — | **3 / 50 / 11 / 1** | 200 |" in table
+
+
+def test_a_missing_checkpoint_step_is_an_error_not_a_zero(tmp_path):
+    (tmp_path / "a42.json").write_text(json.dumps(_curve({2000: (0, 1, 0, 0)})))
+    policy = cs.Policy("a", "policy a", 8000, {42: "a42.json"})
+    with pytest.raises(ValueError, match="no checkpoint step 8000"):
+        cs.read_study(tmp_path, (policy,))
+
+
+def test_two_proportion_z():
+    # 30/100 vs 10/100: pooled 0.2, se = sqrt(0.2 * 0.8 * 0.02) = 0.0566, z = 0.2 / 0.0566.
+    assert math.isclose(cs.two_proportion_z(30, 100, 10, 100), 0.2 / math.sqrt(0.0032), rel_tol=1e-12)
+    assert cs.two_proportion_z(10, 100, 30, 100) < 0
+    assert cs.two_proportion_z(0, 100, 0, 100) == 0.0
+
+
+def test_the_shipped_study_reads_whole():
+    """Every policy of docs/results/cpu_learning_spatial has at least two seeds of 100
+    episodes at its step, so the tables in docs/results.md can be rebuilt from it."""
+    study = cs.read_study(cs.DEFAULT_DIR)
+    for policy in cs.POLICIES:
+        assert len(study[policy.key]) >= 2, policy.key
+        assert all(c["episodes"] == 100 for c in study[policy.key].values()), policy.key
