@@ -22,9 +22,11 @@ import json
 import math
 import pathlib
 
+from driftjax import evaluate
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_DIR = ROOT / "docs" / "results" / "cpu_learning_spatial"
-MILESTONES = ("successes", "moved", "raised", "other_raised")
+MILESTONES = ("successes", *evaluate.MILESTONES)  # the evaluator's counts, in its order
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,27 +37,22 @@ class Policy:
     files: dict[int, str]  # training seed -> learning-curve file in the study's folder
 
 
-def _seeds(stem: str, first: str | None = None) -> dict[int, str]:
-    """Seed 42's file predates the seed suffix for most policies: `first` names it."""
-    return {42: first or f"{stem}_s42.json", 43: f"{stem}_s43.json", 44: f"{stem}_s44.json"}
+def _seeds(stem: str, suffixed_42: bool = False) -> dict[int, str]:
+    """Seed 42's file predates the seed suffix for most policies (`STEM.json`)."""
+    return {42: f"{stem}_s42.json" if suffixed_42 else f"{stem}.json", 43: f"{stem}_s43.json", 44: f"{stem}_s44.json"}
 
 
 POLICIES = (
-    Policy("flow-10", "pi0.5 flow, 10 steps", 8000, _seeds("curve_flow10", "curve_flow10.json")),
-    Policy("flow-1", "pi0.5 flow, 1 step", 8000, _seeds("curve_flow1", "curve_flow1.json")),
-    Policy("meanflow", "MeanFlow, 1 step", 8000, _seeds("curve_meanflow", "curve_meanflow.json")),
-    Policy("snapflow", "SnapFlow, 1 step", 8000, _seeds("curve_snapflow", "curve_snapflow.json")),
-    Policy("drift-pdtd", "DriftingVLA (PDTD), G = 8", 8000,
-           _seeds("curve_drift_pdtd_g8", "curve_drift_pdtd_g8.json")),
-    Policy("drift-chunk", "chunk-wise drifting, G = 8", 8000,
-           _seeds("curve_drift_chunk_g8", "curve_drift_chunk_g8.json")),
-    Policy("drift-step", "step-wise drifting, G = 8", 8000, _seeds("curve_drift_step_g8")),
-    Policy("post-fresh", "from flow: fresh expert, joint update, +4000", 4000,
-           _seeds("curve_post_fresh_g8", "curve_post_fresh_g8.json")),
-    Policy("warm-start", "from flow: flow expert kept, +4000", 4000,
-           _seeds("curve_warm_start_g8", "curve_warm_start_g8.json")),
-    Policy("expert-only", "from flow: fresh expert, backbone frozen, +4000", 4000,
-           _seeds("curve_expert_only_g8", "curve_expert_only_g8.json")),
+    Policy("flow-10", "pi0.5 flow, 10 steps", 8000, _seeds("curve_flow10")),
+    Policy("flow-1", "pi0.5 flow, 1 step", 8000, _seeds("curve_flow1")),
+    Policy("meanflow", "MeanFlow, 1 step", 8000, _seeds("curve_meanflow")),
+    Policy("snapflow", "SnapFlow, 1 step", 8000, _seeds("curve_snapflow")),
+    Policy("drift-pdtd", "DriftingVLA (PDTD), G = 8", 8000, _seeds("curve_drift_pdtd_g8")),
+    Policy("drift-chunk", "chunk-wise drifting, G = 8", 8000, _seeds("curve_drift_chunk_g8")),
+    Policy("drift-step", "step-wise drifting, G = 8", 8000, _seeds("curve_drift_step_g8", suffixed_42=True)),
+    Policy("post-fresh", "from flow: fresh expert, joint update, +4000", 4000, _seeds("curve_post_fresh_g8")),
+    Policy("warm-start", "from flow: flow expert kept, +4000", 4000, _seeds("curve_warm_start_g8")),
+    Policy("expert-only", "from flow: fresh expert, backbone frozen, +4000", 4000, _seeds("curve_expert_only_g8")),
 )
 
 # The paper's claims as (claim, policy expected better, policy expected worse).

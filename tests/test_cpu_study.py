@@ -14,7 +14,7 @@ def _curve(points):
     """A learning-curve JSON as benchmarks/learning_curve.py writes it, at the given
     {step: (successes, moved, raised, other_raised)}."""
     def overall(c):
-        return dict(zip(("successes", "moved", "raised", "other_raised"), c), episodes=100, rate=c[0] / 100)
+        return dict(zip(cs.MILESTONES, c), episodes=100, rate=c[0] / 100)
     return {"benchmark": "learning_curve", "points": [
         {"step": step, "overall": overall(c), "suites": {"spatial": overall(c)}} for step, c in points.items()]}
 
