@@ -1,12 +1,14 @@
 """The CPU learning study's tables over training seeds, from its learning-curve files.
 
 Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
-and evaluated on the same 100 spatial episodes by `benchmarks/learning_curve.py`, which
-wrote one JSON per run. This script reads those files at one checkpoint step per policy
+and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
+which wrote one JSON per run. There are two studies: `spatial` (every policy) and `object`
+(flow and the two drifting geometries from scratch, session 9). This script reads those files at one checkpoint step per policy
 and prints, per policy, every seed's counts and their sum, then the paper's five claims as
 two-proportion z-tests on the summed counts. Nothing is recomputed: it only tabulates.
 
     PYTHONPATH=. python benchmarks/cpu_study.py                    # docs/results/cpu_learning_spatial
+    PYTHONPATH=. python benchmarks/cpu_study.py --study object     # docs/results/cpu_learning_object
     PYTHONPATH=. python benchmarks/cpu_study.py --dir D --out study.json
 
 Counts are success / moved / raised / other raised (the evaluator's milestones: moved or
@@ -26,6 +28,7 @@ from driftjax import evaluate
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_DIR = ROOT / "docs" / "results" / "cpu_learning_spatial"
+OBJECT_DIR = ROOT / "docs" / "results" / "cpu_learning_object"
 MILESTONES = ("successes", *evaluate.MILESTONES)  # the evaluator's counts, in its order
 
 
@@ -54,6 +57,14 @@ POLICIES = (
     Policy("warm-start", "from flow: flow expert kept, +4000", 4000, _seeds("curve_warm_start_g8")),
     Policy("expert-only", "from flow: fresh expert, backbone frozen, +4000", 4000, _seeds("curve_expert_only_g8")),
 )
+
+# The object-suite study trains a subset of the policies; its files always carry the seed.
+_OBJECT_STEMS = {"flow-10": "curve_flow10", "flow-1": "curve_flow1",
+                 "drift-pdtd": "curve_drift_pdtd_g8", "drift-chunk": "curve_drift_chunk_g8"}
+OBJECT_POLICIES = tuple(dataclasses.replace(p, files=_seeds(_OBJECT_STEMS[p.key], suffixed_42=True))
+                        for p in POLICIES if p.key in _OBJECT_STEMS)
+
+STUDIES = {"spatial": (DEFAULT_DIR, POLICIES), "object": (OBJECT_DIR, OBJECT_POLICIES)}
 
 # The paper's claims as (claim, policy expected better, policy expected worse).
 CLAIMS = (
@@ -133,13 +144,16 @@ def markdown(study, policies=POLICIES) -> str:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--dir", type=pathlib.Path, default=DEFAULT_DIR, help="the study's curve files")
+    parser.add_argument("--study", choices=sorted(STUDIES), default="spatial", help="which suite's study")
+    parser.add_argument("--dir", type=pathlib.Path, help="the study's curve files (default: the shipped ones)")
     parser.add_argument("--out", type=pathlib.Path, help="also write the counts as JSON here")
     args = parser.parse_args(argv)
-    if not args.dir.is_dir():
-        raise SystemExit(f"no such folder: {args.dir}")
-    study = read_study(args.dir)
-    print(markdown(study))
+    default_dir, policies = STUDIES[args.study]
+    folder = args.dir or default_dir
+    if not folder.is_dir():
+        raise SystemExit(f"no such folder: {folder}")
+    study = read_study(folder, policies)
+    print(markdown(study, policies))
     if args.out:
         args.out.write_text(json.dumps({k: {str(s): c for s, c in v.items()} for k, v in study.items()}, indent=1))
         print(f"wrote {args.out}")

@@ -46,10 +46,19 @@ def test_two_proportion_z():
     assert cs.two_proportion_z(0, 100, 0, 100) == 0.0
 
 
-def test_the_shipped_study_reads_whole():
-    """Every policy of docs/results/cpu_learning_spatial has at least two seeds of 100
-    episodes at its step, so the tables in docs/results.md can be rebuilt from it."""
-    study = cs.read_study(cs.DEFAULT_DIR)
-    for policy in cs.POLICIES:
+@pytest.mark.parametrize("name", sorted(cs.STUDIES))
+def test_the_shipped_study_reads_whole(name):
+    """Every policy of each shipped study (docs/results/cpu_learning_<suite>) has at least
+    two seeds of 100 episodes at its step, so the tables in docs/results.md can be rebuilt."""
+    folder, policies = cs.STUDIES[name]
+    study = cs.read_study(folder, policies)
+    for policy in policies:
         assert len(study[policy.key]) >= 2, policy.key
         assert all(c["episodes"] == 100 for c in study[policy.key].values()), policy.key
+
+
+def test_the_object_study_names_its_seed_42_files_with_the_suffix():
+    files = {p.key: p.files for p in cs.OBJECT_POLICIES}
+    assert sorted(files) == ["drift-chunk", "drift-pdtd", "flow-1", "flow-10"]
+    assert files["flow-10"][42] == "curve_flow10_s42.json"
+    assert files["drift-pdtd"][44] == "curve_drift_pdtd_g8_s44.json"
