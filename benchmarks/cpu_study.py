@@ -3,7 +3,8 @@
 Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
 which wrote one JSON per run. There are two studies: `spatial` (every policy) and `object`
-(flow and the two drifting geometries from scratch, session 9). This script reads those files at one checkpoint step per policy
+(flow and the two drifting geometries from scratch, and the three post-training rows;
+session 9). This script reads those files at one checkpoint step per policy
 and prints, per policy, every seed's counts and their sum, then the paper's five claims as
 two-proportion z-tests on the summed counts. Nothing is recomputed: it only tabulates.
 
@@ -60,7 +61,9 @@ POLICIES = (
 
 # The object-suite study trains a subset of the policies; its files always carry the seed.
 _OBJECT_STEMS = {"flow-10": "curve_flow10", "flow-1": "curve_flow1",
-                 "drift-pdtd": "curve_drift_pdtd_g8", "drift-chunk": "curve_drift_chunk_g8"}
+                 "drift-pdtd": "curve_drift_pdtd_g8", "drift-chunk": "curve_drift_chunk_g8",
+                 "post-fresh": "curve_post_fresh_g8", "warm-start": "curve_warm_start_g8",
+                 "expert-only": "curve_expert_only_g8"}
 OBJECT_POLICIES = tuple(dataclasses.replace(p, files=_seeds(_OBJECT_STEMS[p.key], suffixed_42=True))
                         for p in POLICIES if p.key in _OBJECT_STEMS)
 
