@@ -59,13 +59,16 @@ POLICIES = (
     Policy("expert-only", "from flow: fresh expert, backbone frozen, +4000", 4000, _seeds("curve_expert_only_g8")),
 )
 
+
+def _seed_42_suffixed(policy: Policy) -> Policy:
+    """The same policy with seed 42's file named like the other seeds' (`STEM_s42.json`)."""
+    stem = policy.files[43].removesuffix("_s43.json")
+    return dataclasses.replace(policy, files=_seeds(stem, suffixed_42=True))
+
+
 # The object-suite study trains a subset of the policies; its files always carry the seed.
-_OBJECT_STEMS = {"flow-10": "curve_flow10", "flow-1": "curve_flow1",
-                 "drift-pdtd": "curve_drift_pdtd_g8", "drift-chunk": "curve_drift_chunk_g8",
-                 "post-fresh": "curve_post_fresh_g8", "warm-start": "curve_warm_start_g8",
-                 "expert-only": "curve_expert_only_g8"}
-OBJECT_POLICIES = tuple(dataclasses.replace(p, files=_seeds(_OBJECT_STEMS[p.key], suffixed_42=True))
-                        for p in POLICIES if p.key in _OBJECT_STEMS)
+OBJECT_KEYS = ("flow-10", "flow-1", "drift-pdtd", "drift-chunk", "post-fresh", "warm-start", "expert-only")
+OBJECT_POLICIES = tuple(_seed_42_suffixed(p) for p in POLICIES if p.key in OBJECT_KEYS)
 
 STUDIES = {"spatial": (DEFAULT_DIR, POLICIES), "object": (OBJECT_DIR, OBJECT_POLICIES)}
 
