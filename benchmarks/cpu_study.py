@@ -3,8 +3,8 @@
 Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
 which wrote one JSON per run. There are two studies: `spatial` (every policy) and `object`
-(flow and the two drifting geometries from scratch, and the three post-training rows;
-session 9). This script reads those files at one checkpoint step per policy
+(flow and the three drifting geometries from scratch, and the three post-training rows;
+sessions 9 and 10). This script reads those files at one checkpoint step per policy
 and prints, per policy, every seed's counts and their sum, then the paper's five claims as
 two-proportion z-tests on the summed counts. Nothing is recomputed: it only tabulates.
 
@@ -67,7 +67,8 @@ def _seed_42_suffixed(policy: Policy) -> Policy:
 
 
 # The object-suite study trains a subset of the policies; its files always carry the seed.
-OBJECT_KEYS = ("flow-10", "flow-1", "drift-pdtd", "drift-chunk", "post-fresh", "warm-start", "expert-only")
+OBJECT_KEYS = (
+    "flow-10", "flow-1", "drift-pdtd", "drift-chunk", "drift-step", "post-fresh", "warm-start", "expert-only")
 OBJECT_POLICIES = tuple(_seed_42_suffixed(p) for p in POLICIES if p.key in OBJECT_KEYS)
 
 STUDIES = {"spatial": (DEFAULT_DIR, POLICIES), "object": (OBJECT_DIR, OBJECT_POLICIES)}
