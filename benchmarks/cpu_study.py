@@ -2,11 +2,10 @@
 
 Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
-which wrote one JSON per run. There are two studies: `spatial` (every policy) and `object`
-(flow and the three drifting geometries from scratch, and the three post-training rows;
-sessions 9 and 10). This script reads those files at one checkpoint step per policy
-and prints, per policy, every seed's counts and their sum, then the paper's five claims as
-two-proportion z-tests on the summed counts. Nothing is recomputed: it only tabulates.
+which wrote one JSON per run. There are two studies, of every policy below: `spatial`
+(sessions 4-8) and `object` (sessions 9 and 10). This script reads those files at one
+checkpoint step per policy and prints, per policy, every seed's counts and their sum, then
+the paper's five claims as two-proportion z-tests on the summed counts. Nothing is recomputed: it only tabulates.
 
     PYTHONPATH=. python benchmarks/cpu_study.py                    # docs/results/cpu_learning_spatial
     PYTHONPATH=. python benchmarks/cpu_study.py --study object     # docs/results/cpu_learning_object
@@ -66,10 +65,8 @@ def _seed_42_suffixed(policy: Policy) -> Policy:
     return dataclasses.replace(policy, files=_seeds(stem, suffixed_42=True))
 
 
-# The object-suite study trains a subset of the policies; its files always carry the seed.
-OBJECT_KEYS = (
-    "flow-10", "flow-1", "drift-pdtd", "drift-chunk", "drift-step", "post-fresh", "warm-start", "expert-only")
-OBJECT_POLICIES = tuple(_seed_42_suffixed(p) for p in POLICIES if p.key in OBJECT_KEYS)
+# The object-suite study trains every policy too; its files always carry the seed.
+OBJECT_POLICIES = tuple(_seed_42_suffixed(p) for p in POLICIES)
 
 STUDIES = {"spatial": (DEFAULT_DIR, POLICIES), "object": (OBJECT_DIR, OBJECT_POLICIES)}
 

@@ -59,7 +59,8 @@ def test_the_shipped_study_reads_whole(name):
 
 def test_the_object_study_names_its_seed_42_files_with_the_suffix():
     files = {p.key: p.files for p in cs.OBJECT_POLICIES}
-    assert sorted(files) == ["drift-chunk", "drift-pdtd", "drift-step", "expert-only", "flow-1", "flow-10", "post-fresh", "warm-start"]
+    assert list(files) == [p.key for p in cs.POLICIES]
     assert files["flow-10"][42] == "curve_flow10_s42.json"
     assert files["drift-pdtd"][44] == "curve_drift_pdtd_g8_s44.json"
     assert files["drift-step"][42] == "curve_drift_step_g8_s42.json"
+    assert files["meanflow"][42] == "curve_meanflow_s42.json"
