@@ -5,7 +5,8 @@ and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curv
 which wrote one JSON per run. There are two studies, of every policy below: `spatial`
 (sessions 4-8) and `object` (sessions 9 and 10). This script reads those files at one
 checkpoint step per policy and prints, per policy, every seed's counts and their sum, then
-the paper's five claims as two-proportion z-tests on the summed counts. Nothing is recomputed: it only tabulates.
+the paper's five claims as two-proportion z-tests on the summed counts. Nothing is
+recomputed: it only tabulates.
 
     PYTHONPATH=. python benchmarks/cpu_study.py                    # docs/results/cpu_learning_spatial
     PYTHONPATH=. python benchmarks/cpu_study.py --study object     # docs/results/cpu_learning_object
