@@ -445,7 +445,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     tokenizer = models.tokenizer.get_tokenizer(config.data.tokenizer, config.data.tokenizer_path or None)
 
     parts = build_training(config, model_config, mesh)
-    state_sh, step_fn = parts.state_shardings, parts.step_fn
+    step_fn = parts.step_fn
     if meta is not None:
         state, _ = checkpointer.restore(parts.abstract_state, latest)
         start_step = int(state["step"])
