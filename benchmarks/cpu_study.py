@@ -2,14 +2,16 @@
 
 Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
-which wrote one JSON per run. There are two studies, of every policy below: `spatial`
-(sessions 4-8) and `object` (sessions 9 and 10). This script reads those files at one
+which wrote one JSON per run. There are three studies: `spatial` (sessions 4-8) and
+`object` (sessions 9 and 10) of every policy below, and `goal` (session 11) of the flow and
+drifting policies and the post-training rows. This script reads those files at one
 checkpoint step per policy and prints, per policy, every seed's counts and their sum, then
 the paper's five claims as two-proportion z-tests on the summed counts. Nothing is
 recomputed: it only tabulates.
 
     PYTHONPATH=. python benchmarks/cpu_study.py                    # docs/results/cpu_learning_spatial
     PYTHONPATH=. python benchmarks/cpu_study.py --study object     # docs/results/cpu_learning_object
+    PYTHONPATH=. python benchmarks/cpu_study.py --study goal       # docs/results/cpu_learning_goal
     PYTHONPATH=. python benchmarks/cpu_study.py --dir D --out study.json
 
 Counts are success / moved / raised / other raised (the evaluator's milestones: moved or
@@ -30,6 +32,7 @@ from driftjax import evaluate
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_DIR = ROOT / "docs" / "results" / "cpu_learning_spatial"
 OBJECT_DIR = ROOT / "docs" / "results" / "cpu_learning_object"
+GOAL_DIR = ROOT / "docs" / "results" / "cpu_learning_goal"
 MILESTONES = ("successes", *evaluate.MILESTONES)  # the evaluator's counts, in its order
 
 
@@ -41,35 +44,41 @@ class Policy:
     files: dict[int, str]  # training seed -> learning-curve file in the study's folder
 
 
-def _seeds(stem: str, suffixed_42: bool = False) -> dict[int, str]:
-    """Seed 42's file predates the seed suffix for most policies (`STEM.json`)."""
+def _seeds(stem: str, suffixed_42: bool) -> dict[int, str]:
+    """Every seed's curve file; seed 42's predates the seed suffix where not `suffixed_42`."""
     return {42: f"{stem}_s42.json" if suffixed_42 else f"{stem}.json", 43: f"{stem}_s43.json", 44: f"{stem}_s44.json"}
 
 
-POLICIES = (
-    Policy("flow-10", "pi0.5 flow, 10 steps", 8000, _seeds("curve_flow10")),
-    Policy("flow-1", "pi0.5 flow, 1 step", 8000, _seeds("curve_flow1")),
-    Policy("meanflow", "MeanFlow, 1 step", 8000, _seeds("curve_meanflow")),
-    Policy("snapflow", "SnapFlow, 1 step", 8000, _seeds("curve_snapflow")),
-    Policy("drift-pdtd", "DriftingVLA (PDTD), G = 8", 8000, _seeds("curve_drift_pdtd_g8")),
-    Policy("drift-chunk", "chunk-wise drifting, G = 8", 8000, _seeds("curve_drift_chunk_g8")),
-    Policy("drift-step", "step-wise drifting, G = 8", 8000, _seeds("curve_drift_step_g8", suffixed_42=True)),
-    Policy("post-fresh", "from flow: fresh expert, joint update, +4000", 4000, _seeds("curve_post_fresh_g8")),
-    Policy("warm-start", "from flow: flow expert kept, +4000", 4000, _seeds("curve_warm_start_g8")),
-    Policy("expert-only", "from flow: fresh expert, backbone frozen, +4000", 4000, _seeds("curve_expert_only_g8")),
+# key, label, checkpoint step compared, curve file stem
+_POLICY_TABLE = (
+    ("flow-10", "pi0.5 flow, 10 steps", 8000, "curve_flow10"),
+    ("flow-1", "pi0.5 flow, 1 step", 8000, "curve_flow1"),
+    ("meanflow", "MeanFlow, 1 step", 8000, "curve_meanflow"),
+    ("snapflow", "SnapFlow, 1 step", 8000, "curve_snapflow"),
+    ("drift-pdtd", "DriftingVLA (PDTD), G = 8", 8000, "curve_drift_pdtd_g8"),
+    ("drift-chunk", "chunk-wise drifting, G = 8", 8000, "curve_drift_chunk_g8"),
+    ("drift-step", "step-wise drifting, G = 8", 8000, "curve_drift_step_g8"),
+    ("post-fresh", "from flow: fresh expert, joint update, +4000", 4000, "curve_post_fresh_g8"),
+    ("warm-start", "from flow: flow expert kept, +4000", 4000, "curve_warm_start_g8"),
+    ("expert-only", "from flow: fresh expert, backbone frozen, +4000", 4000, "curve_expert_only_g8"),
 )
 
+# In the spatial study seed 42's files predate the seed suffix, except step-wise drifting's
+# (trained later); the object study's files always carry the seed.
+POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=k == "drift-step"))
+                 for k, label, step, stem in _POLICY_TABLE)
+OBJECT_POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=True))
+                        for k, label, step, stem in _POLICY_TABLE)
 
-def _seed_42_suffixed(policy: Policy) -> Policy:
-    """The same policy with seed 42's file named like the other seeds' (`STEM_s42.json`)."""
-    stem = policy.files[43].removesuffix("_s43.json")
-    return dataclasses.replace(policy, files=_seeds(stem, suffixed_42=True))
+# The goal-suite study (one session of CPU time) leaves out the two distillation baselines,
+# which none of the five claims tests; its files are named like the object study's.
+GOAL_POLICIES = tuple(p for p in OBJECT_POLICIES if p.key not in ("meanflow", "snapflow"))
 
-
-# The object-suite study trains every policy too; its files always carry the seed.
-OBJECT_POLICIES = tuple(_seed_42_suffixed(p) for p in POLICIES)
-
-STUDIES = {"spatial": (DEFAULT_DIR, POLICIES), "object": (OBJECT_DIR, OBJECT_POLICIES)}
+STUDIES = {
+    "spatial": (DEFAULT_DIR, POLICIES),
+    "object": (OBJECT_DIR, OBJECT_POLICIES),
+    "goal": (GOAL_DIR, GOAL_POLICIES),
+}
 
 # The paper's claims as (claim, policy expected better, policy expected worse).
 CLAIMS = (

@@ -64,3 +64,10 @@ def test_the_object_study_names_its_seed_42_files_with_the_suffix():
     assert files["drift-pdtd"][44] == "curve_drift_pdtd_g8_s44.json"
     assert files["drift-step"][42] == "curve_drift_step_g8_s42.json"
     assert files["meanflow"][42] == "curve_meanflow_s42.json"
+
+
+def test_the_goal_study_holds_every_policy_a_claim_compares():
+    keys = [p.key for p in cs.GOAL_POLICIES]
+    assert {k for _, better, worse in cs.CLAIMS for k in (better, worse)} <= set(keys)
+    assert "meanflow" not in keys and "snapflow" not in keys
+    assert dict((p.key, p.files) for p in cs.GOAL_POLICIES)["drift-step"][43] == "curve_drift_step_g8_s43.json"
