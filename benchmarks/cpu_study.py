@@ -70,9 +70,8 @@ POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=k == "drift-ste
 OBJECT_POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=True))
                         for k, label, step, stem in _POLICY_TABLE)
 
-# The goal-suite study (one session of CPU time) leaves out the two distillation baselines,
-# which none of the five claims tests; its files are named like the object study's.
-GOAL_POLICIES = tuple(p for p in OBJECT_POLICIES if p.key not in ("meanflow", "snapflow"))
+# The goal-suite study holds the same policies, its files named like the object study's.
+GOAL_POLICIES = OBJECT_POLICIES
 
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),

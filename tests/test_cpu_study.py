@@ -69,5 +69,5 @@ def test_the_object_study_names_its_seed_42_files_with_the_suffix():
 def test_the_goal_study_holds_every_policy_a_claim_compares():
     keys = [p.key for p in cs.GOAL_POLICIES]
     assert {k for _, better, worse in cs.CLAIMS for k in (better, worse)} <= set(keys)
-    assert "meanflow" not in keys and "snapflow" not in keys
+    assert keys == [p.key for p in cs.OBJECT_POLICIES]
     assert dict((p.key, p.files) for p in cs.GOAL_POLICIES)["drift-step"][43] == "curve_drift_step_g8_s43.json"
