@@ -2,9 +2,8 @@
 
 Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
-which wrote one JSON per run. There are three studies: `spatial` (sessions 4-8) and
-`object` (sessions 9 and 10) of every policy below, and `goal` (session 11) of the flow and
-drifting policies and the post-training rows. This script reads those files at one
+which wrote one JSON per run. There are three studies of every policy below: `spatial`
+(sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12). This script reads those files at one
 checkpoint step per policy and prints, per policy, every seed's counts and their sum, then
 the paper's five claims as two-proportion z-tests on the summed counts. Nothing is
 recomputed: it only tabulates.
