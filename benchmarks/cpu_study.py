@@ -3,10 +3,10 @@
 Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
 which wrote one JSON per run. There are three studies of every policy below: `spatial`
-(sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12). This script reads those files at one
-checkpoint step per policy and prints, per policy, every seed's counts and their sum, then
-the paper's five claims as two-proportion z-tests on the summed counts. Nothing is
-recomputed: it only tabulates.
+(sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12). This script
+reads those files at one checkpoint step per policy and prints, per policy, every seed's
+counts and their sum, then the paper's five claims as two-proportion z-tests on the
+summed counts. Nothing is recomputed: it only tabulates.
 
     PYTHONPATH=. python benchmarks/cpu_study.py                    # docs/results/cpu_learning_spatial
     PYTHONPATH=. python benchmarks/cpu_study.py --study object     # docs/results/cpu_learning_object

@@ -66,7 +66,7 @@ def test_the_object_study_names_its_seed_42_files_with_the_suffix():
     assert files["meanflow"][42] == "curve_meanflow_s42.json"
 
 
-def test_the_goal_study_holds_every_policy_a_claim_compares():
+def test_the_goal_study_holds_every_policy_of_the_object_study():
     keys = [p.key for p in cs.GOAL_POLICIES]
     assert {k for _, better, worse in cs.CLAIMS for k in (better, worse)} <= set(keys)
     assert keys == [p.key for p in cs.OBJECT_POLICIES]
