@@ -11,11 +11,14 @@
 #   * the GPU tests (tests marked `gpu`), beside the demo dataset's generation;
 #   * `paper_table.py run` for $CELLS x $SEEDS at $BUDGET, $JOBS at a time, no deadline,
 #     appending to $LOG/paper_grid.jsonl (copy it into docs/results/paper_grid.jsonl);
-#   * with CURVE=1, flow's learning curve (10 steps) on its checkpoints kept every 2000 steps,
-#     started as soon as flow is trained, beside the other cells' evaluations (every cell of
-#     the session keeps those checkpoints then: ~0.9 GB each at `small`).
+#   * with CURVE=1, flow's learning curves (10 steps, then 1 step) on its checkpoints kept
+#     every 2000 steps, and the chunk diagnostics of its final checkpoint, started as soon as
+#     flow is trained, beside the other cells' evaluations (every cell of the session keeps
+#     those checkpoints then: ~0.9 GB each at `small`; none of them comes back, their
+#     figures do).
 # Settings (environment): BUDGET (gpu-8k), SEEDS (42), CELLS (flow,random), JOBS (2),
-# CURVE (1), GPU_TESTS (1), LOG (runs/session). `$LOG/DONE` appears when all is finished.
+# CURVE (1), GPU_TESTS (1: all GPU tests, 0: none, else a pytest -k expression),
+# LOG (runs/session). `$LOG/DONE` appears when all is finished.
 set -u
 cd "$(dirname "$0")/.."
 BUDGET=${BUDGET:-gpu-8k} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=${JOBS:-2}
@@ -43,8 +46,9 @@ export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.18}
 note() { echo "[$(date +%T)] $*" >> "$LOG/session.log"; }
 nvidia-smi -L > "$LOG/card.txt" 2>&1
 note "start: budget $BUDGET, cells $CELLS, seeds $SEEDS, $JOBS at a time"
-if [ "$GPU_TESTS" = 1 ]; then
-  (python3 -m pytest -q -m gpu tests/test_expert.py tests/test_evaluate.py > "$LOG/gpu-tests.log" 2>&1 \
+if [ "$GPU_TESTS" != 0 ]; then
+  only=(); [ "$GPU_TESTS" != 1 ] && only=(-k "$GPU_TESTS")
+  (python3 -m pytest -q -m gpu ${only[@]+"${only[@]}"} tests/test_expert.py tests/test_evaluate.py > "$LOG/gpu-tests.log" 2>&1 \
     && note "gpu tests passed" || note "gpu tests FAILED") &
 fi
 python3 benchmarks/paper_table.py run --budget "$BUDGET" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" \
@@ -57,10 +61,14 @@ if [ "$CURVE" = 1 ]; then
 print(p.BUDGETS['$BUDGET']['overrides']['train.steps'], p.budget_suites('$BUDGET'))")
   until [ -d "$run/checkpoints/$final" ] || ! kill -0 $GRID 2>/dev/null; do sleep 5; done
   if [ -d "$run/checkpoints/$final" ]; then
-    note "flow trained; its learning curve starts"
-    python3 benchmarks/learning_curve.py --checkpoint "$run" --suite "$suites" --num-steps 10 --episodes-per-task 10 \
-      --seed "$first_seed" --out "$LOG/curve-flow10" > "$LOG/curve-flow10.log" 2>&1 \
-      && note "curve done" || note "curve FAILED" &
+    note "flow trained; its learning curves and chunk diagnostics start"
+    (for k in 10 1; do
+      python3 benchmarks/learning_curve.py --checkpoint "$run" --suite "$suites" --num-steps $k --episodes-per-task 10 \
+        --seed "$first_seed" --out "$LOG/curve-flow$k" > "$LOG/curve-flow$k.log" 2>&1 \
+        && note "curve flow-$k done" || note "curve flow-$k FAILED"
+    done
+    python3 benchmarks/chunk_diagnostics.py --checkpoint "$run" --out "$LOG/diag-flow.json" > "$LOG/diag-flow.log" 2>&1 \
+      && note "flow diagnostics done" || note "flow diagnostics FAILED") &
   fi
 fi
 wait $GRID && note "grid done" || note "grid: some cells failed (see $LOG/grid.log)"

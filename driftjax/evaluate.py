@@ -147,7 +147,21 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
 
 
 MILESTONES = ("moved", "raised", "other_raised")  # Suite.milestones_from_pos, in its order
-OUTCOMES = ("success", *MILESTONES)  # per episode, latched over the task's step budget
+OUTCOMES = ("success", *MILESTONES)  # per episode, latched until it succeeds or its budget ends
+
+
+def latch(reached, now, t, budgets):
+    """The outcomes reached so far (N, len(OUTCOMES)) bool after control step ``t``.
+
+    ``now``: (N, len(OUTCOMES)) bool, what holds after step t; ``budgets``: (N,) the
+    episodes' step budgets. An episode is over once it has succeeded (LIBERO ends an
+    episode at success) or its budget is spent, so nothing after that counts: a policy
+    that finishes its task and then lifts another object does not score ``other_raised``.
+    Both backends use this rule (the C one steps until every episode is over, MJX to the
+    longest budget), so they agree. Works on numpy and jax arrays alike.
+    """
+    live = (t < budgets) & ~reached[:, 0]
+    return reached | (now & live[:, None])
 
 
 def outcomes_from_pos(suite, pos, start_pos, task_id):
@@ -160,8 +174,8 @@ def outcomes_from_pos(suite, pos, start_pos, task_id):
 def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, num_steps: int | None = None):
     """jitted (params, task_ids (N,), inits, keys (N, 2)) -> outcomes [, frames (T, N, S, S, 3)].
 
-    ``outcomes``: ``OUTCOMES`` -> (N,) bool, each true if it held at any step within the
-    task's budget (the milestones: ``Suite.milestones_from_pos``). ``params`` is
+    ``outcomes``: ``OUTCOMES`` -> (N,) bool, each true if it held at any step before the
+    episode was over (``latch``; the milestones: ``Suite.milestones_from_pos``). ``params`` is
     ``rpolicy.params``. ``num_steps`` (default: the longest step budget of the suite)
     shortens the episodes, for tests."""
     budgets = jnp.asarray([t.max_steps for t in suite.tasks], jnp.int32)
@@ -185,7 +199,7 @@ def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, 
             states = jax.vmap(suite.step)(states, chunk[:, t % replan])
             now = jax.vmap(functools.partial(outcomes_from_pos, suite))(
                 jax.vmap(suite.entity_pos)(states), start_pos, task_ids)
-            reached = reached | (now & (t < budgets[task_ids])[:, None])
+            reached = latch(reached, now, t, budgets[task_ids])
             frame = jax.vmap(suite.render_cameras)(states)[:, 0] if record_frames else None
             return (states, pstate, chunk, reached), frame
 
@@ -335,7 +349,7 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
                                                           jnp.asarray(keys), t))
         sim.step(chunk[:, t % replan])
         now = np.asarray(outcomes_now(jnp.asarray(sim.privileged()["pos"]), start_pos, tids))
-        reached |= now & (t < budgets)[:, None]
+        reached = latch(reached, now, t, budgets)
         if reached[:, 0].all():
             break
     outcomes = dict(zip(OUTCOMES, reached.T))

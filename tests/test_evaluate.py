@@ -36,6 +36,25 @@ def test_report_table_has_tasks_suites_and_overall():
     assert evaluate.format_table([old]).splitlines()[-1].endswith("| — | — | — |")
 
 
+def test_an_episode_is_over_at_its_first_success_or_at_the_end_of_its_budget():
+    """`latch`: nothing an episode does after it succeeded, or after its budget, counts."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    budgets = np.array([5, 5, 2])
+    steps = [  # what holds after each step (success, moved, raised, other raised), per episode
+        [[1, 1, 0, 0], [0, 1, 0, 0], [0, 0, 0, 0]],  # episode 0 succeeds at step 0
+        [[0, 1, 1, 1], [0, 1, 1, 1], [0, 0, 0, 1]],  # ... so its later milestones are ignored
+        [[1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 1, 1]],  # step 2 is past episode 2's budget of 2
+    ]
+    expected = [[1, 1, 0, 0], [1, 1, 1, 1], [0, 0, 0, 1]]
+    for xp in (np, jnp):
+        reached = xp.zeros((3, len(evaluate.OUTCOMES)), bool)
+        for t, now in enumerate(steps):
+            reached = evaluate.latch(reached, xp.asarray(now, bool), t, xp.asarray(budgets))
+        np.testing.assert_array_equal(np.asarray(reached), np.asarray(expected, bool))
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("name", evaluate.SUITES)
 def test_scripted_expert_scores_95_percent_through_the_evaluator(name):
