@@ -3,7 +3,9 @@
 Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
 which wrote one JSON per run. There are three studies of every policy below: `spatial`
-(sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12). This script
+(sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12), and one of
+flow and PDTD on two seeds: `long` (session 13).
+This script
 reads those files at one checkpoint step per policy and prints, per policy, every seed's
 counts and their sum, then the paper's five claims as two-proportion z-tests on the
 summed counts. Nothing is recomputed: it only tabulates.
@@ -11,6 +13,7 @@ summed counts. Nothing is recomputed: it only tabulates.
     PYTHONPATH=. python benchmarks/cpu_study.py                    # docs/results/cpu_learning_spatial
     PYTHONPATH=. python benchmarks/cpu_study.py --study object     # docs/results/cpu_learning_object
     PYTHONPATH=. python benchmarks/cpu_study.py --study goal       # docs/results/cpu_learning_goal
+    PYTHONPATH=. python benchmarks/cpu_study.py --study long       # docs/results/cpu_learning_long
     PYTHONPATH=. python benchmarks/cpu_study.py --dir D --out study.json
 
 Counts are success / moved / raised / other raised (the evaluator's milestones: moved or
@@ -32,6 +35,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_DIR = ROOT / "docs" / "results" / "cpu_learning_spatial"
 OBJECT_DIR = ROOT / "docs" / "results" / "cpu_learning_object"
 GOAL_DIR = ROOT / "docs" / "results" / "cpu_learning_goal"
+LONG_DIR = ROOT / "docs" / "results" / "cpu_learning_long"
 MILESTONES = ("successes", *evaluate.MILESTONES)  # the evaluator's counts, in its order
 
 
@@ -72,10 +76,18 @@ OBJECT_POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=True))
 # The goal-suite study holds the same policies, its files named like the object study's.
 GOAL_POLICIES = OBJECT_POLICIES
 
+# The long-suite study (session 13): the policies trained so far, on seeds 42 and 43.
+LONG_SEEDS = (42, 43)
+LONG_KEYS = ("flow-10", "flow-1", "drift-pdtd")
+LONG_POLICIES = tuple(
+    dataclasses.replace(p, files={s: f for s, f in p.files.items() if s in LONG_SEEDS})
+    for p in OBJECT_POLICIES if p.key in LONG_KEYS)
+
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),
     "object": (OBJECT_DIR, OBJECT_POLICIES),
     "goal": (GOAL_DIR, GOAL_POLICIES),
+    "long": (LONG_DIR, LONG_POLICIES),
 }
 
 # The paper's claims as (claim, policy expected better, policy expected worse).
