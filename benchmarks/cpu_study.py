@@ -4,11 +4,10 @@ Each policy of the study (docs/results.md, "CPU learning study") was trained onc
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
 which wrote one JSON per run. There are three studies of every policy below: `spatial`
 (sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12), and one of
-flow, PDTD and chunk-wise drifting on two seeds: `long` (session 13).
-This script
-reads those files at one checkpoint step per policy and prints, per policy, every seed's
-counts and their sum, then the paper's five claims as two-proportion z-tests on the
-summed counts. Nothing is recomputed: it only tabulates.
+the policies the claims compare (no MeanFlow or SnapFlow) on two seeds: `long` (session
+13). This script reads those files at one checkpoint step per policy and prints, per
+policy, every seed's counts and their sum, then the paper's five claims as two-proportion
+z-tests on the summed counts. Nothing is recomputed: it only tabulates.
 
     PYTHONPATH=. python benchmarks/cpu_study.py                    # docs/results/cpu_learning_spatial
     PYTHONPATH=. python benchmarks/cpu_study.py --study object     # docs/results/cpu_learning_object
@@ -78,7 +77,7 @@ GOAL_POLICIES = OBJECT_POLICIES
 
 # The long-suite study (session 13): the policies trained so far, on seeds 42 and 43.
 LONG_SEEDS = (42, 43)
-LONG_KEYS = ("flow-10", "flow-1", "drift-pdtd", "drift-chunk")
+LONG_KEYS = ("flow-10", "flow-1", "drift-pdtd", "drift-chunk", "post-fresh", "warm-start", "expert-only")
 LONG_POLICIES = tuple(
     dataclasses.replace(p, files={s: f for s, f in p.files.items() if s in LONG_SEEDS})
     for p in OBJECT_POLICIES if p.key in LONG_KEYS)
