@@ -75,7 +75,7 @@ OBJECT_POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=True))
 # The goal-suite study holds the same policies, its files named like the object study's.
 GOAL_POLICIES = OBJECT_POLICIES
 
-# The long-suite study (session 13): the policies trained so far, on seeds 42 and 43.
+# The long-suite study (session 13): the policies the claims compare, on seeds 42 and 43.
 LONG_SEEDS = (42, 43)
 LONG_KEYS = ("flow-10", "flow-1", "drift-pdtd", "drift-chunk", "drift-step", "post-fresh", "warm-start", "expert-only")
 LONG_POLICIES = tuple(
