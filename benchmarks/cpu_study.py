@@ -77,7 +77,8 @@ GOAL_POLICIES = OBJECT_POLICIES
 
 # The long-suite study (session 13): the policies the claims compare, on seeds 42 and 43.
 LONG_SEEDS = (42, 43)
-LONG_KEYS = ("flow-10", "flow-1", "drift-pdtd", "drift-chunk", "drift-step", "post-fresh", "warm-start", "expert-only")
+LONG_KEYS = ("flow-10", "flow-1", "drift-pdtd", "drift-chunk", "drift-step",
+             "post-fresh", "warm-start", "expert-only")
 LONG_POLICIES = tuple(
     dataclasses.replace(p, files={s: f for s, f in p.files.items() if s in LONG_SEEDS})
     for p in OBJECT_POLICIES if p.key in LONG_KEYS)
