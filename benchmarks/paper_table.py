@@ -152,7 +152,9 @@ BUDGETS: dict[str, dict] = {
     # has (docs/results.md, "Running the GPU grid"): three cells train side by side at about
     # 41 steps/s together on one H100, so a session fills about five cells and the grid of
     # 2 seeds x 9 trained cells fits four sessions. Flow's curve at 2000-step intervals
-    # (`--keep-every 2000`) shows whether it beats the random floor by its end.
+    # (`--keep-every 2000`) shows whether it beats the random floor by its end. Session 13
+    # (one H100, seed 42): flow-10 1 of 400 against random's 0, not clearly above it; the
+    # `gpu-pilot` curves decide the grid's budget (docs/results.md).
     "gpu-8k": {
         "overrides": {**_GPU_LONG_OVERRIDES, "train.steps": 8000},
         "episodes_per_task": 10, "save_every": 2000,
