@@ -75,13 +75,12 @@ OBJECT_POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=True))
 # The goal-suite study holds the same policies, its files named like the object study's.
 GOAL_POLICIES = OBJECT_POLICIES
 
-# The long-suite study (session 13): the policies the claims compare, on seeds 42 and 43.
+# The long-suite study (session 13) leaves out the two distillation baselines, which no
+# claim compares, and has seeds 42 and 43 only.
 LONG_SEEDS = (42, 43)
-LONG_KEYS = ("flow-10", "flow-1", "drift-pdtd", "drift-chunk", "drift-step",
-             "post-fresh", "warm-start", "expert-only")
 LONG_POLICIES = tuple(
     dataclasses.replace(p, files={s: f for s, f in p.files.items() if s in LONG_SEEDS})
-    for p in OBJECT_POLICIES if p.key in LONG_KEYS)
+    for p in OBJECT_POLICIES if p.key not in ("meanflow", "snapflow"))
 
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),
