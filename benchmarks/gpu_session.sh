@@ -11,18 +11,20 @@
 #   * the GPU tests (tests marked `gpu`), beside the demo dataset's generation;
 #   * `paper_table.py run` for $CELLS x $SEEDS at $BUDGET, $JOBS at a time, no deadline,
 #     appending to $LOG/paper_grid.jsonl (copy it into docs/results/paper_grid.jsonl);
-#   * with CURVE=1, flow's learning curves (10 steps, then 1 step) on its checkpoints kept
+#   * with CURVE=1, flow's learning curves (at each of $CURVE_K Euler steps) on its checkpoints kept
 #     every 2000 steps, and the chunk diagnostics of its final checkpoint, started as soon as
 #     flow is trained, beside the other cells' evaluations (every cell of the session keeps
 #     those checkpoints then: ~0.9 GB each at `small`; none of them comes back, their
 #     figures do).
 # Settings (environment): BUDGET (gpu-8k), SEEDS (42), CELLS (flow,random), JOBS (2),
-# CURVE (1), GPU_TESTS (1: all GPU tests, 0: none, else a pytest -k expression),
-# LOG (runs/session). `$LOG/DONE` appears when all is finished.
+# CURVE (1), CURVE_K (the curves' Euler step counts, "10 1"), CURVE_STEPS (the checkpoints
+# they evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
+# pytest -k expression), LOG (runs/session). `$LOG/DONE` appears when all is finished.
 set -u
 cd "$(dirname "$0")/.."
 BUDGET=${BUDGET:-gpu-8k} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=${JOBS:-2}
-CURVE=${CURVE:-1} GPU_TESTS=${GPU_TESTS:-1} LOG=${LOG:-runs/session}
+CURVE=${CURVE:-1} CURVE_K=${CURVE_K:-10 1} CURVE_STEPS=${CURVE_STEPS:-all}
+GPU_TESTS=${GPU_TESTS:-1} LOG=${LOG:-runs/session}
 mkdir -p "$LOG"
 
 if [ "${1:-}" = watch ]; then
@@ -62,8 +64,9 @@ print(p.BUDGETS['$BUDGET']['overrides']['train.steps'], p.budget_suites('$BUDGET
   until [ -d "$run/checkpoints/$final" ] || ! kill -0 $GRID 2>/dev/null; do sleep 5; done
   if [ -d "$run/checkpoints/$final" ]; then
     note "flow trained; its learning curves and chunk diagnostics start"
-    (for k in 10 1; do
+    (for k in $CURVE_K; do
       python3 benchmarks/learning_curve.py --checkpoint "$run" --suite "$suites" --num-steps $k --episodes-per-task 10 \
+        --steps "$CURVE_STEPS" \
         --seed "$first_seed" --out "$LOG/curve-flow$k" > "$LOG/curve-flow$k.log" 2>&1 \
         && note "curve flow-$k done" || note "curve flow-$k FAILED"
     done
