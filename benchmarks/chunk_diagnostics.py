@@ -23,7 +23,14 @@ reports per action channel (normalized units, valid steps only):
     the single chunk-wise group (``chunk_demo_*``) for comparison. A large ratio and a
     weight near zero mean the siblings form a tight cluster that sees mostly itself.
 
+For flow checkpoints also ``flow_time_profile``: the flow loss on the same batch at fixed
+times t (``mse``), and again with the network fed t = 1 whatever the true t
+(``mse_fed_t1``). Equal columns mean the velocity ignores its time input, which makes K
+Euler steps shrink the noise towards the conditional mean by only (1 - 1/K)^K instead of
+removing it, while one step (t = 1, where the network is trained most) is unaffected.
+
     python benchmarks/chunk_diagnostics.py --checkpoint RUN [--data DATASET] [--batch 64] [--siblings 16]
+        [--num-steps K] [--dtype float32|bfloat16]
 
 Prints a table and writes ``<RUN>/diagnostics/chunk_diagnostics.json`` (or ``--out``).
 """
@@ -81,13 +88,48 @@ def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndar
     }
 
 
-def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, siblings: int, seed: int) -> dict:
+FLOW_TIMES = (0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
+
+
+def flow_time_profile(params, cfg, obs, actions: jax.Array, coord_mask: jax.Array, key: jax.Array,
+                      times=FLOW_TIMES) -> dict[str, list[float]]:
+    """Flow loss of a flow network at fixed times, with its true time input and with t = 1.
+
+    Args:
+      obs: Observation of B conditions; actions: (B, H, A) normalized demo chunks;
+        coord_mask: (B, H, A) valid coordinates.
+    Returns:
+      {"t": times, "mse": [...], "mse_fed_t1": [...]}, one value per time (normalized
+      units squared), on one noise draw shared by every time.
+    """
+    from driftjax import models
+    from driftjax.objectives import common, flow
+
+    noise = jax.random.normal(key, actions.shape)
+    target = noise - actions
+
+    @jax.jit
+    def losses(params, obs, t):
+        cache = models.encode_prefix(params, cfg, obs)
+        tb = jnp.full(actions.shape[:1], t, jnp.float32)
+        x_t = flow.interpolate(noise, actions, tb)
+        mse = lambda fed: common.masked_mean(  # noqa: E731
+            jnp.square(models.velocity(params, cfg, cache, x_t, fed) - target), coord_mask)
+        return mse(tb), mse(jnp.ones_like(tb))
+
+    pairs = [tuple(float(v) for v in losses(params, obs, jnp.float32(t))) for t in times]
+    return {"t": list(times), "mse": [p[0] for p in pairs], "mse_fed_t1": [p[1] for p in pairs]}
+
+
+def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, siblings: int, seed: int,
+             num_steps: int | None = None, dtype: str | None = None) -> dict:
     from driftjax import inputs, models
     from driftjax.data import DataLoader, LeRobotDataset
     from driftjax.drifting import pdtd_loss
+    from driftjax.objectives import common
     from driftjax.runtime import load_policy
 
-    policy = load_policy(run_dir)
+    policy = load_policy(run_dir, dtype=dtype)
     cfg = policy.model_config
     if data is None:  # the run's own training data ("" means the generated tabletop default)
         import ml_collections
@@ -103,7 +145,7 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
     finally:
         loader.close()
     mb = inputs.model_batch(raw, cfg, policy.tokenizer)
-    steps = policy.default_num_steps()
+    steps = policy.default_num_steps() if num_steps is None else num_steps
 
     @jax.jit
     def generate(params, obs, key):
@@ -129,9 +171,13 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
         stats[f"{geometry}_demo_distance_ratio"] = np.asarray(m["demo_distance_ratio_per_group"])[keep].tolist()
         stats[f"{geometry}_demo_weight"] = np.asarray(m["demo_weight_per_group"])[keep].tolist()
     stats["field_siblings"] = int(field_sibs.shape[1])
+    if policy.method == "flow":
+        mask = common.coord_mask(mb, mb["actions"].shape)
+        stats["flow_time_profile"] = flow_time_profile(policy.params, cfg, mb["obs"], jnp.asarray(mb["actions"]),
+                                                       mask, jax.random.fold_in(jax.random.key(seed), 1))
     return {"checkpoint": str(run_dir), "step": policy.step, "method": policy.method,
             "geometry": policy.config["drift"]["geometry"] if policy.method == "drift" else None,
-            "num_steps": steps, "batch": batch, "siblings": siblings, "data": str(data),
+            "num_steps": steps, "dtype": cfg.dtype, "batch": batch, "siblings": siblings, "data": str(data),
             "temperatures": list(policy.config["drift"]["temperatures"]),
             "channels": list(CHANNELS[:dims]), **stats}
 
@@ -147,6 +193,12 @@ def format_table(result: dict) -> str:
                      f"{result['pdtd_demo_distance_ratio'][d]:.2f} | {weights(result['pdtd_demo_weight'][d])} |")
     lines.append(f"| all (one chunk-wise group) |" + " |" * (len(keys) + 1) +
                  f" {result['chunk_demo_distance_ratio'][0]:.2f} | {weights(result['chunk_demo_weight'][0])} |")
+    profile = result.get("flow_time_profile")
+    if profile:
+        lines += ["", "| flow time t | " + " | ".join(f"{t:g}" for t in profile["t"]) + " |",
+                  "|---" * (len(profile["t"]) + 1) + "|",
+                  "| flow MSE | " + " | ".join(f"{v:.3f}" for v in profile["mse"]) + " |",
+                  "| flow MSE, fed t = 1 | " + " | ".join(f"{v:.3f}" for v in profile["mse_fed_t1"]) + " |"]
     return "\n".join(lines)
 
 
@@ -157,20 +209,26 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=64, help="conditions")
     ap.add_argument("--siblings", type=int, default=16, help="chunks generated per condition")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--num-steps", type=int, default=None, help="sampling steps (default: the policy's own)")
+    ap.add_argument("--dtype", choices=("float32", "bfloat16"), default=None,
+                    help="compute dtype (default: the run's own)")
     ap.add_argument("--out", default=None, help="output JSON (default RUN/diagnostics/chunk_diagnostics.json)")
     args = ap.parse_args(argv)
     if args.batch < 2 or args.siblings < 1:
         ap.error("--batch must be >= 2 and --siblings >= 1")
+    if args.num_steps is not None and args.num_steps < 1:
+        ap.error("--num-steps must be >= 1")
     from driftjax.compile_cache import enable_compilation_cache
 
     enable_compilation_cache()
     run = pathlib.Path(args.checkpoint)
-    result = diagnose(run, pathlib.Path(args.data) if args.data else None, args.batch, args.siblings, args.seed)
+    result = diagnose(run, pathlib.Path(args.data) if args.data else None, args.batch, args.siblings, args.seed,
+                      num_steps=args.num_steps, dtype=args.dtype)
     out = pathlib.Path(args.out or run / "diagnostics" / "chunk_diagnostics.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
-    print(f"{result['method']} {result['geometry'] or ''} step {result['step']} ({args.batch} conditions x "
-          f"{args.siblings} siblings, normalized units)")
+    print(f"{result['method']} {result['geometry'] or ''} step {result['step']}, {result['num_steps']} step(s), "
+          f"{result['dtype']} ({args.batch} conditions x {args.siblings} siblings, normalized units)")
     print(format_table(result))
     print(f"wrote {out}")
     return 0

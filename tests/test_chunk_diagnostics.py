@@ -50,3 +50,30 @@ def test_unconditional_is_the_mean_absolute_deviation():
     s = cd.chunk_statistics(np.repeat(demo[:, None], 2, 1), demo, np.ones((50, 5), bool), 2, rng)
     want = np.abs(demo - demo.mean(axis=(0, 1))).mean(axis=(0, 1))
     assert s["unconditional"] == pytest.approx(want.tolist())
+
+
+def test_the_flow_time_profile_tells_a_time_blind_velocity_from_one_that_uses_its_time():
+    import jax
+    import jax.numpy as jnp
+
+    from driftjax import models as M
+    from driftjax.objectives import common
+    from tests.test_models import CFG, make_batch
+
+    params = M.init_params(CFG, jax.random.key(0), method="flow")
+    batch = make_batch(CFG, jax.random.key(1))
+    mask = common.coord_mask(batch, batch["actions"].shape)
+    key = jax.random.key(2)
+    # Fresh params: every adaRMS modulation kernel is zero (openpi's init), so the network
+    # ignores t and feeding t = 1 changes nothing at any time.
+    blind = cd.flow_time_profile(params, CFG, batch["obs"], batch["actions"], mask, key)
+    assert blind["t"] == list(cd.FLOW_TIMES)
+    np.testing.assert_allclose(blind["mse"], blind["mse_fed_t1"], rtol=1e-6)
+    # Give the modulations weight: now the time input matters, except where t is 1 anyway.
+    noisy = jax.tree_util.tree_map_with_path(
+        lambda path, x: x + 0.5 * jax.random.normal(jax.random.key(3), x.shape)
+        if "kernel" in jax.tree_util.keystr(path) and "norm" in jax.tree_util.keystr(path) else x, params)
+    seeing = cd.flow_time_profile(noisy, CFG, batch["obs"], batch["actions"], mask, key)
+    gaps = np.abs(np.subtract(seeing["mse"], seeing["mse_fed_t1"]))
+    assert gaps[-1] < 1e-6 * seeing["mse"][-1] and all(gaps[:-1] > 1e-4 * np.array(seeing["mse"][:-1]))
+    assert all(np.isfinite(seeing["mse"])) and seeing["mse"] != blind["mse"]

@@ -183,3 +183,6 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     assert len(result["chunk_demo_distance_ratio"]) == 1 and all(r > 0 for r in result["pdtd_demo_distance_ratio"])
     assert all(0 <= w <= 1 for ws in result["pdtd_demo_weight"] + result["chunk_demo_weight"] for w in ws)
     assert "one chunk-wise group" in out.stdout
+    profile = result["flow_time_profile"]
+    assert len(profile["mse"]) == len(profile["t"]) == len(profile["mse_fed_t1"]) and "flow MSE, fed t = 1" in out.stdout
+    assert profile["mse"][-1] == pytest.approx(profile["mse_fed_t1"][-1]) and all(v > 0 for v in profile["mse"])
