@@ -11,8 +11,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import pathlib
 import sys
+import tempfile
 import time
 from typing import Any
 
@@ -286,25 +288,45 @@ def default_demo_path(config, image_size: int) -> str:
 def prepare_data(config, image_size: int):
     """Generates the MJX tabletop demonstrations into ``data.path`` if asked and absent.
 
-    All requested suites go into one dataset, written to a temporary directory and renamed
-    when complete, so an interrupted generation never leaves a half dataset behind.
+    All requested suites go into one dataset, written to a temporary directory of this
+    process's own and renamed when complete, so an interrupted generation never leaves a half
+    dataset behind, and two runs generating the same default dataset at once (two trainings
+    started side by side) never write into each other's files: the first to finish publishes
+    it, the other discards its copy and uses that one.
     """
     path = pathlib.Path(config.data.path or default_demo_path(config, image_size))
     if (path / "meta" / "info.json").is_file() or not config.data.generate:
         return path
     import shutil  # noqa: PLC0415
 
-    from driftjax.data import LeRobotWriter  # noqa: PLC0415
-    from driftjax.envs import generate, tabletop  # noqa: PLC0415 (heavy: MJX)
+    from driftjax.envs import tabletop  # noqa: PLC0415 (heavy: MJX)
 
     suites = tabletop.SUITE_NAMES if config.data.generate_suites == "all" else tuple(config.data.generate_suites.split(","))
     backend = "mjx" if has_gpu() else "c"
-    tmp = path.with_name(path.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    writer = LeRobotWriter(tmp, fps=tabletop.CONTROL_HZ, features=generate.features((image_size, image_size)), robot_type="panda")
-    shared = _SharedWriter(writer)
     print(f"dataset {path} not found: generating {config.data.generate_episodes_per_task} demos per task "
           f"of {suites} ({backend} physics, {image_size}px) ...", flush=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f"{path.name}.partial-{os.getpid()}-", dir=path.parent))
+    try:
+        _generate_demos(config, tmp, suites, image_size, backend)
+        try:
+            tmp.rename(path)
+        except OSError:  # another run published the same dataset first
+            if not (path / "meta" / "info.json").is_file():
+                raise
+            print(f"dataset {path} was published by another run meanwhile: using it", flush=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
+def _generate_demos(config, root: pathlib.Path, suites: tuple, image_size: int, backend: str) -> None:
+    """Writes the scripted demonstrations of ``suites`` into one LeRobot dataset at ``root``."""
+    from driftjax.data import LeRobotWriter  # noqa: PLC0415
+    from driftjax.envs import generate, tabletop  # noqa: PLC0415 (heavy: MJX)
+
+    writer = LeRobotWriter(root, fps=tabletop.CONTROL_HZ, features=generate.features((image_size, image_size)), robot_type="panda")
+    shared = _SharedWriter(writer)
     compiled = {}
     if backend == "mjx" and len(suites) > 1:
         t0 = time.perf_counter()
@@ -312,13 +334,10 @@ def prepare_data(config, image_size: int):
         print(f"compiled the generation rollouts of {len(suites)} suites side by side in "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
     for name in suites:
-        generate.generate_suite(name, config.data.generate_episodes_per_task, str(tmp), image_size=image_size,
-                                seed=config.seed, writer_factory=lambda root: shared, backend=backend,
+        generate.generate_suite(name, config.data.generate_episodes_per_task, str(root), image_size=image_size,
+                                seed=config.seed, writer_factory=lambda _: shared, backend=backend,
                                 compiled_rollout=compiled.get(name))
     writer.close()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp.rename(path)
-    return path
 
 
 @dataclasses.dataclass

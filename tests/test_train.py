@@ -63,6 +63,51 @@ def test_config_names_paths_and_overrides():
     assert libero.model.preset == "pi05" and libero.drift.num_siblings == 8 and libero.init["from"] == "/x"
 
 
+def _demo_config(path):
+    config, _ = configlib.parse_config_args(["--config", "tiny", f"--config.data.path={path}",
+                                             "--config.data.generate=True", "--config.data.generate_suites=spatial"])
+    return config
+
+
+def test_runs_generating_the_same_dataset_at_once_never_share_files(tmp_path, monkeypatch):
+    # Two trainings started side by side both find the default dataset missing. Each must
+    # write its own copy; the first to finish publishes it and the other uses that one.
+    import threading
+
+    writers, barrier = [], threading.Barrier(2, timeout=30)
+
+    def fake_generate(config, root, suites, image_size, backend):
+        writers.append(root)
+        (root / "meta").mkdir()
+        barrier.wait()  # both generate at the same time
+        (root / "data.bin").write_bytes(bytes([len(writers)]) * 64)
+        (root / "meta" / "info.json").write_text("{}")
+
+    monkeypatch.setattr(train, "_generate_demos", fake_generate)
+    target = tmp_path / "demos"
+    results = [None, None]
+    threads = [threading.Thread(target=lambda i=i: results.__setitem__(i, train.prepare_data(_demo_config(target), 32)))
+               for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert results == [target, target] and len(set(writers)) == 2
+    assert (target / "meta" / "info.json").is_file() and len((target / "data.bin").read_bytes()) == 64
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos"]  # no partial copy left behind
+
+
+def test_an_interrupted_generation_leaves_no_dataset_behind(tmp_path, monkeypatch):
+    def failing_generate(config, root, suites, image_size, backend):
+        (root / "meta").mkdir()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "_generate_demos", failing_generate)
+    with pytest.raises(KeyboardInterrupt):
+        train.prepare_data(_demo_config(tmp_path / "demos"), 32)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_post_training_on_other_demonstrations_warns(dataset, tmp_path):
     from driftjax.data import LeRobotDataset, compute_norm_stats
     from driftjax.data.normalize import FeatureStats, NormStats
