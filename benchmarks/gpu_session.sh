@@ -17,13 +17,14 @@
 #     those checkpoints then: ~0.9 GB each at `small`; none of them comes back, their
 #     figures do).
 # Settings (environment): BUDGET (gpu-8k), SEEDS (42), CELLS (flow,random), JOBS (2),
-# CURVE (1), CURVE_K (the curves' Euler step counts, "10 1"), CURVE_STEPS (the checkpoints
-# they evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
+# CURVE (1), CURVE_K (the curves' Euler step counts, "10 1"; empty: no curves, only the
+# diagnostics, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
+# curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
 # pytest -k expression), LOG (runs/session). `$LOG/DONE` appears when all is finished.
 set -u
 cd "$(dirname "$0")/.."
 BUDGET=${BUDGET:-gpu-8k} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=${JOBS:-2}
-CURVE=${CURVE:-1} CURVE_K=${CURVE_K:-10 1} CURVE_STEPS=${CURVE_STEPS:-all}
+CURVE=${CURVE:-1} CURVE_K=${CURVE_K-10 1} CURVE_STEPS=${CURVE_STEPS:-all}
 GPU_TESTS=${GPU_TESTS:-1} LOG=${LOG:-runs/session}
 mkdir -p "$LOG"
 
@@ -54,7 +55,7 @@ if [ "$GPU_TESTS" != 0 ]; then
     && note "gpu tests passed" || note "gpu tests FAILED") &
 fi
 python3 benchmarks/paper_table.py run --budget "$BUDGET" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" \
-  --keep-every "$([ "$CURVE" = 1 ] && echo 2000 || echo 0)" --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
+  --keep-every "$([ "$CURVE" = 1 ] && [ -n "$CURVE_K" ] && echo 2000 || echo 0)" --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
 GRID=$!
 if [ "$CURVE" = 1 ]; then
   first_seed=${SEEDS%%,*}
