@@ -292,7 +292,8 @@ def prepare_data(config, image_size: int):
     process's own and renamed when complete, so an interrupted generation never leaves a half
     dataset behind, and two runs generating the same default dataset at once (two trainings
     started side by side) never write into each other's files: the first to finish publishes
-    it, the other discards its copy and uses that one.
+    it, the other discards its copy and uses that one. Only a run killed outright leaves its
+    ``<name>.partial-<pid>-*`` directory behind; nothing reads it, and it is safe to delete.
     """
     path = pathlib.Path(config.data.path or default_demo_path(config, image_size))
     if (path / "meta" / "info.json").is_file() or not config.data.generate:
