@@ -109,16 +109,20 @@ def flow_time_profile(params, cfg, obs, actions: jax.Array, coord_mask: jax.Arra
     target = noise - actions
 
     @jax.jit
-    def losses(params, obs, t):
+    def losses(params, obs, ts):  # ts (T,) -> (T, 2); the prefix is encoded once for every t
         cache = models.encode_prefix(params, cfg, obs)
-        tb = jnp.full(actions.shape[:1], t, jnp.float32)
-        x_t = flow.interpolate(noise, actions, tb)
-        mse = lambda fed: common.masked_mean(  # noqa: E731
-            jnp.square(models.velocity(params, cfg, cache, x_t, fed) - target), coord_mask)
-        return mse(tb), mse(jnp.ones_like(tb))
 
-    pairs = [tuple(float(v) for v in losses(params, obs, jnp.float32(t))) for t in times]
-    return {"t": list(times), "mse": [p[0] for p in pairs], "mse_fed_t1": [p[1] for p in pairs]}
+        def at(t):
+            tb = jnp.full(actions.shape[:1], t, jnp.float32)
+            x_t = flow.interpolate(noise, actions, tb)
+            mse = lambda fed: common.masked_mean(  # noqa: E731
+                jnp.square(models.velocity(params, cfg, cache, x_t, fed) - target), coord_mask)
+            return jnp.stack([mse(tb), mse(jnp.ones_like(tb))])
+
+        return jax.vmap(at)(ts)
+
+    pairs = np.asarray(losses(params, obs, jnp.asarray(times, jnp.float32)), np.float64)
+    return {"t": list(times), "mse": pairs[:, 0].tolist(), "mse_fed_t1": pairs[:, 1].tolist()}
 
 
 def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, siblings: int, seed: int,
