@@ -4,8 +4,8 @@ Each policy of the study (docs/results.md, "CPU learning study") was trained onc
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
 which wrote one JSON per run. There are three studies of every policy below: `spatial`
 (sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12), and one of
-the policies the claims compare (no MeanFlow or SnapFlow) on two seeds: `long` (session
-13). This script reads those files at one checkpoint step per policy and prints, per
+the policies the claims compare (no MeanFlow or SnapFlow): `long` (seeds 42 and 43 in
+session 13, seed 44 in session 15). This script reads those files at one checkpoint step per policy and prints, per
 policy, every seed's counts and their sum, then the paper's five claims as two-proportion
 z-tests on the summed counts. Nothing is recomputed: it only tabulates.
 
@@ -75,12 +75,9 @@ OBJECT_POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=True))
 # The goal-suite study holds the same policies, its files named like the object study's.
 GOAL_POLICIES = OBJECT_POLICIES
 
-# The long-suite study (session 13) leaves out the two distillation baselines, which no
-# claim compares, and has seeds 42 and 43 only.
-LONG_SEEDS = (42, 43)
-LONG_POLICIES = tuple(
-    dataclasses.replace(p, files={s: f for s, f in p.files.items() if s in LONG_SEEDS})
-    for p in OBJECT_POLICIES if p.key not in ("meanflow", "snapflow"))
+# The long-suite study (sessions 13 and 15) leaves out the two distillation baselines,
+# which no claim compares.
+LONG_POLICIES = tuple(p for p in OBJECT_POLICIES if p.key not in ("meanflow", "snapflow"))
 
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),

@@ -73,9 +73,9 @@ def test_the_goal_study_holds_every_policy_of_the_object_study():
     assert dict((p.key, p.files) for p in cs.GOAL_POLICIES)["drift-step"][43] == "curve_drift_step_g8_s43.json"
 
 
-def test_the_long_study_holds_two_seeds_of_every_policy_a_claim_compares():
+def test_the_long_study_holds_three_seeds_of_every_policy_a_claim_compares():
     files = {p.key: p.files for p in cs.LONG_POLICIES}
     assert list(files) == [p.key for p in cs.OBJECT_POLICIES if p.key not in ("meanflow", "snapflow")]
     assert {k for _, better, worse in cs.CLAIMS for k in (better, worse)} <= set(files)
-    assert all(sorted(f) == [42, 43] for f in files.values())
-    assert files["flow-1"][43] == "curve_flow1_s43.json"
+    assert all(sorted(f) == [42, 43, 44] for f in files.values())
+    assert files["flow-1"][44] == "curve_flow1_s44.json"
