@@ -145,6 +145,17 @@ def markdown(curve: dict) -> str:
     return "\n".join(lines)
 
 
+def _output_dir(path: str) -> pathlib.Path:
+    """``--out``, created now: a bad one must fail before the evaluation, not after it."""
+    out = pathlib.Path(path)
+    if out.suffix in (".json", ".md"):
+        raise SystemExit(f"--out {path}: names a directory (learning_curve.json and .md go into it), not a {out.suffix} file")
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"--out {path}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True, help="a run directory written by driftjax.train")
@@ -158,12 +169,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-ema", action="store_true")
     ap.add_argument("--backend", choices=("mjx", "c"), default=None)
     args = ap.parse_args(argv)
+    out = _output_dir(args.out)
     enable_compilation_cache()
     curve = learning_curve(args.checkpoint, steps=args.steps, suites=args.suite,
                            episodes_per_task=args.episodes_per_task, replan_steps=args.replan_steps,
                            num_steps=args.num_steps, seed=args.seed, use_ema=not args.no_ema, backend=args.backend)
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     (out / "learning_curve.json").write_text(json.dumps(curve, indent=2))
     table = markdown(curve)
     (out / "learning_curve.md").write_text(

@@ -167,6 +167,19 @@ def test_learning_curve_evaluates_every_checkpoint_like_the_evaluator(tiny_run, 
         lc.checkpoint_steps(tiny_run, "100,150")
 
 
+def test_learning_curve_rejects_a_bad_out_before_evaluating(tmp_path, monkeypatch):
+    """A file-like or file-occupied ``--out`` fails at once, not after minutes of rollouts
+    (it used to make a directory named ``curve.json``, or fail only when writing)."""
+    lc = load_benchmark("learning_curve")
+    monkeypatch.setattr(lc, "learning_curve", lambda *a, **k: pytest.fail("evaluated despite a bad --out"))
+    with pytest.raises(SystemExit, match="names a directory"):
+        lc.main(["--checkpoint", "run", "--out", str(tmp_path / "curve.json")])
+    assert not (tmp_path / "curve.json").exists()
+    (tmp_path / "taken").write_text("")
+    with pytest.raises(SystemExit, match="exists and is not a directory"):
+        lc.main(["--checkpoint", "run", "--out", str(tmp_path / "taken")])
+
+
 def test_random_actions_score_near_zero_through_the_evaluator(tmp_path):
     """The floor a trained policy must beat: uniform random actions rarely meet a goal (and
     a predicate that is always true would show up here)."""
