@@ -226,9 +226,11 @@ def main(argv=None) -> int:
 
     enable_compilation_cache()
     run = pathlib.Path(args.checkpoint)
+    out = pathlib.Path(args.out or run / "diagnostics" / "chunk_diagnostics.json")
+    if out.is_dir():  # fail now, not after the diagnosis
+        ap.error(f"--out {out}: is a directory; name the JSON file to write")
     result = diagnose(run, pathlib.Path(args.data) if args.data else None, args.batch, args.siblings, args.seed,
                       num_steps=args.num_steps, dtype=args.dtype)
-    out = pathlib.Path(args.out or run / "diagnostics" / "chunk_diagnostics.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(f"{result['method']} {result['geometry'] or ''} step {result['step']}, {result['num_steps']} step(s), "

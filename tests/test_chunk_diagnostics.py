@@ -77,3 +77,9 @@ def test_the_flow_time_profile_tells_a_time_blind_velocity_from_one_that_uses_it
     gaps = np.abs(np.subtract(seeing["mse"], seeing["mse_fed_t1"]))
     assert gaps[-1] < 1e-6 * seeing["mse"][-1] and all(gaps[:-1] > 1e-4 * np.array(seeing["mse"][:-1]))
     assert all(np.isfinite(seeing["mse"])) and seeing["mse"] != blind["mse"]
+
+
+def test_an_out_that_is_a_directory_fails_before_the_diagnosis(tmp_path, monkeypatch):
+    monkeypatch.setattr(cd, "diagnose", lambda *a, **k: pytest.fail("diagnosed despite a bad --out"))
+    with pytest.raises(SystemExit):
+        cd.main(["--checkpoint", "run", "--out", str(tmp_path)])
