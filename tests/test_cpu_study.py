@@ -48,12 +48,12 @@ def test_two_proportion_z():
 
 @pytest.mark.parametrize("name", sorted(cs.STUDIES))
 def test_the_shipped_study_reads_whole(name):
-    """Every policy of each shipped study (docs/results/cpu_learning_<suite>) has at least
-    two seeds of 100 episodes at its step, so the tables in docs/results.md can be rebuilt."""
+    """Every policy of each shipped study (docs/results/cpu_learning_<suite>) has all three
+    training seeds of 100 episodes at its step, so the tables in docs/results.md can be rebuilt."""
     folder, policies = cs.STUDIES[name]
     study = cs.read_study(folder, policies)
     for policy in policies:
-        assert len(study[policy.key]) >= 2, policy.key
+        assert sorted(study[policy.key]) == [42, 43, 44], policy.key
         assert all(c["episodes"] == 100 for c in study[policy.key].values()), policy.key
 
 
