@@ -5,7 +5,8 @@ and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curv
 which wrote one JSON per run. There are three studies of every policy below: `spatial`
 (sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12), and one of
 the policies the claims compare (no MeanFlow or SnapFlow): `long` (seeds 42 and 43 in
-session 13, seed 44 in session 15). This script reads those files at one checkpoint step per policy and prints, per
+session 13, seed 44 in session 15); every policy has the three training seeds 42, 43 and
+44. This script reads those files at one checkpoint step per policy and prints, per
 policy, every seed's counts and their sum, then the paper's five claims as two-proportion
 z-tests on the summed counts. Nothing is recomputed: it only tabulates.
 

@@ -149,7 +149,8 @@ def _output_dir(path: str) -> pathlib.Path:
     """``--out``, created now: a bad one must fail before the evaluation, not after it."""
     out = pathlib.Path(path)
     if out.suffix in (".json", ".md"):
-        raise SystemExit(f"--out {path}: names a directory (learning_curve.json and .md go into it), not a {out.suffix} file")
+        raise SystemExit(f"--out {path}: names a directory (learning_curve.json and .md go into it), "
+                         f"not a {out.suffix} file")
     if out.exists() and not out.is_dir():
         raise SystemExit(f"--out {path}: exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
