@@ -28,6 +28,7 @@ import numpy as np
 
 from driftjax.envs import scene as sc
 from driftjax.envs import tabletop as tt
+from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
 
 
 def make_run(suite: tt.Suite, steps: int, images: bool):
@@ -87,6 +88,7 @@ def main(argv=None):
   p.add_argument("--repeats", type=int, default=2)
   p.add_argument("--no-images", action="store_true", help="skip the physics+2cams mode")
   args = p.parse_args(argv)
+  out = output_dir(args.out, "env_throughput.json")
   gpu = jax.default_backend() == "gpu"
   if args.batch_sizes:
     sizes = [int(x) for x in args.batch_sizes.split(",")]
@@ -102,11 +104,10 @@ def main(argv=None):
       rows.append(r)
       print(f"{b:6d} {r['mode']:>14} {r['control_steps_per_s']:13.0f} {r['physics_steps_per_s']:13.0f} "
             f"{r['frames_per_s']:10.0f} {r['compile_s']:9.1f}", flush=True)
-  os.makedirs(args.out, exist_ok=True)
   meta = {"suite": args.suite, "image_size": args.image_size, "device": str(jax.devices()[0]),
           "backend": jax.default_backend(), "jax": jax.__version__, "python": platform.python_version(),
           "substeps": sc.SUBSTEPS, "timestep": sc.TIMESTEP}
-  with open(os.path.join(args.out, "env_throughput.json"), "w") as f:
+  with open(out / "env_throughput.json", "w") as f:
     json.dump({"meta": meta, "rows": rows}, f, indent=2)
 
 

@@ -27,6 +27,8 @@ import time
 
 import jax
 
+from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
+
 
 def random_policy_of(preset: str, image_size: int, dtype: str | None, method: str):
     """A `LoadedPolicy` with random weights and unit norm stats (no checkpoint needed)."""
@@ -61,6 +63,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="CPU smoke test: tiny, spatial, 1 episode per task")
     args = ap.parse_args(argv)
+    out = output_dir(args.out, "eval_throughput.json")
     if args.quick:
         args.preset, args.image_size, args.suite, args.episodes_per_task = "tiny", 32, "spatial", 1
     from driftjax import evaluate
@@ -77,8 +80,6 @@ def main(argv=None) -> int:
         policy = random_policy_of(args.preset, args.image_size, args.dtype or ("bfloat16" if gpu else None),
                                   args.method)
     setup_s = time.perf_counter() - t0
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     t1 = time.perf_counter()
     report = evaluate.evaluate_run(args.checkpoint, policy=policy, suites=args.suite,
                                    episodes_per_task=args.episodes_per_task, seed=args.seed, out_dir=out)

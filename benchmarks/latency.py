@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from driftjax import models as M
+from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
 
 
 def _timeit(fn, *args, iters: int, warmup: int) -> dict:
@@ -138,7 +139,7 @@ def main(argv=None):
         args.image_size = M.get_preset("tiny").image_size
     param_dtype = args.param_dtype or args.dtype
 
-    os.makedirs(args.out, exist_ok=True)
+    out = output_dir(args.out, "latency.json")
     results = {
         "device": str(jax.devices()[0].device_kind),
         "backend": jax.default_backend(),
@@ -172,9 +173,9 @@ def main(argv=None):
             if "speedup_flow10_over_drift" in r:
                 line += f" | {r['speedup_flow10_over_drift']:6.2f}x"
             print(line, flush=True)
-            with open(os.path.join(args.out, "latency.json"), "w") as f:
+            with open(out / "latency.json", "w") as f:
                 json.dump(results, f, indent=2)
-    print(f"wrote {os.path.join(args.out, 'latency.json')}")
+    print(f"wrote {out / 'latency.json'}")
     return 0
 
 

@@ -31,6 +31,7 @@ from driftjax.checkpoint import Checkpointer
 from driftjax.compile_cache import enable_compilation_cache
 from driftjax.envs import make_suite
 from driftjax.runtime import load_policy
+from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
 
 
 def checkpoint_steps(run_dir: pathlib.Path, wanted: str = "all") -> list[int]:
@@ -145,18 +146,6 @@ def markdown(curve: dict) -> str:
     return "\n".join(lines)
 
 
-def _output_dir(path: str) -> pathlib.Path:
-    """``--out``, created now: a bad one must fail before the evaluation, not after it."""
-    out = pathlib.Path(path)
-    if out.suffix in (".json", ".md"):
-        raise SystemExit(f"--out {path}: names a directory (learning_curve.json and .md go into it), "
-                         f"not a {out.suffix} file")
-    if out.exists() and not out.is_dir():
-        raise SystemExit(f"--out {path}: exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True, help="a run directory written by driftjax.train")
@@ -170,7 +159,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-ema", action="store_true")
     ap.add_argument("--backend", choices=("mjx", "c"), default=None)
     args = ap.parse_args(argv)
-    out = _output_dir(args.out)
+    out = output_dir(args.out, "learning_curve.json and .md")
     enable_compilation_cache()
     curve = learning_curve(args.checkpoint, steps=args.steps, suites=args.suite,
                            episodes_per_task=args.episodes_per_task, replan_steps=args.replan_steps,

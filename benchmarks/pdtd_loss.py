@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from driftjax.drifting import pdtd_loss
+from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
 
 SHAPES = [(32, 8, 50, 32), (256, 8, 10, 32)]
 
@@ -80,6 +81,7 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--quick", action="store_true", help="tiny shapes, for a smoke test")
     args = parser.parse_args(argv)
+    out = None if args.out is None else output_dir(args.out, "pdtd_loss.json")
     shapes = [(4, 4, 5, 3)] if args.quick else SHAPES
     device = jax.devices()[0]
     print(f"device: {device.device_kind} ({device.platform}), jax {jax.__version__}")
@@ -111,9 +113,8 @@ def main(argv=None):
                 f"naive loop {r['naive_loop_ms']:9.3f} ms   speedup {r['speedup']:6.1f}x",
                 flush=True,
             )
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        path = args.out / "pdtd_loss.json"
+    if out is not None:
+        path = out / "pdtd_loss.json"
         payload = {
             "device": device.device_kind,
             "platform": device.platform,

@@ -27,6 +27,7 @@ import numpy as np
 from mujoco import mjx
 
 from driftjax.envs import render as R
+from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
 
 SCENE_XML = """
 <mujoco>
@@ -165,7 +166,7 @@ def _fmt(row):
   return f"{head} {row.get('error') or row.get('skipped')}"
 
 
-def main():
+def main(argv=None):
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   p.add_argument("--out", required=True, help="directory for the JSON result")
   p.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
@@ -178,7 +179,8 @@ def main():
   p.add_argument("--min-time", type=float, default=None, help="seconds timed per point")
   p.add_argument("--compare-mjx-ray", action="store_true",
                  help="also time depth from mjx.ray vs ours (default on in cpu mode)")
-  args = p.parse_args()
+  args = p.parse_args(argv)
+  out = output_dir(args.out, f"render_throughput_{args.mode}.json")
 
   cpu = args.mode == "cpu"
   if not cpu and jax.default_backend() != "gpu":
@@ -200,8 +202,7 @@ def main():
   if cpu or args.compare_mjx_ray:
     result["mjx_ray_vs_ours"] = bench_mjx_ray(mx, m, 64, 8 if cpu else 256, min_time)
 
-  os.makedirs(args.out, exist_ok=True)
-  path = os.path.join(args.out, f"render_throughput_{args.mode}.json")
+  path = out / f"render_throughput_{args.mode}.json"
   with open(path, "w") as f:
     json.dump(result, f, indent=2)
   print(f"\n{result['device_kind']} ({result['backend']}), {m.ngeom} geoms, one camera")

@@ -58,6 +58,7 @@ from train_throughput import (  # noqa: E402  (shared benchmark helpers, same fo
     training_config,
     write_json,
 )
+from outdir import output_dir  # noqa: E402  (same folder)
 
 TOLERANCE = {"float32": {"loss": 1e-5, "leaf": 1e-4}, "bfloat16": {"loss": 1e-2, "leaf": 5e-2}}
 
@@ -295,8 +296,8 @@ def main(argv=None) -> int:
     if set(modes) - {"dp", "fsdp"}:
         ap.error("--modes takes dp and/or fsdp")
     t_start = time.perf_counter()
-    os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, "fit_check.json" if args.fit_check else "scaling.json")
+    name = "fit_check.json" if args.fit_check else "scaling.json"
+    path = os.path.join(output_dir(args.out, name), name)
     env = environment()
     previous = None
     if os.path.exists(path) and not args.fresh:

@@ -44,6 +44,8 @@ import types
 
 import numpy as np
 
+from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 GIB = 2**30
 DEFAULT_MEM_FRACTION = "0.95"  # of the card for JAX's pool: "does it fit" means the whole card
@@ -418,6 +420,7 @@ def main(argv=None) -> int:
         return child_main(args.child, measure)
     if not args.out:
         ap.error("--out is required")
+    out = output_dir(args.out, "train_throughput.json")
     if args.quick:
         args.presets, args.siblings, args.dtype, args.batch, args.steps, args.warmup = "tiny", "1,2,8", "float32", 4, 2, 1
     t_start = time.perf_counter()
@@ -428,8 +431,7 @@ def main(argv=None) -> int:
     if args.batch < 1 or args.steps < 1:
         ap.error("--batch and --steps must be positive")
 
-    os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, "train_throughput.json")
+    path = os.path.join(out, "train_throughput.json")
     results = None
     if os.path.exists(path) and not args.fresh:
         with open(path) as f:

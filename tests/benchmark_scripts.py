@@ -10,7 +10,10 @@ BENCHMARKS = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
 
 def load_benchmark(name: str) -> ModuleType:
     """benchmarks/<name>.py as the module ``name``, registered in ``sys.modules`` (dataclasses
-    look their module up there while a class is built)."""
+    look their module up there while a class is built). benchmarks/ goes on ``sys.path``,
+    as it does for a script run directly, so the scripts' shared helpers import."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
     spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module

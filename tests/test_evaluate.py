@@ -172,11 +172,11 @@ def test_learning_curve_rejects_a_bad_out_before_evaluating(tmp_path, monkeypatc
     (it used to make a directory named ``curve.json``, or fail only when writing)."""
     lc = load_benchmark("learning_curve")
     monkeypatch.setattr(lc, "learning_curve", lambda *a, **k: pytest.fail("evaluated despite a bad --out"))
-    with pytest.raises(SystemExit, match="names a directory"):
+    with pytest.raises(SystemExit, match="names a folder"):
         lc.main(["--checkpoint", "run", "--out", str(tmp_path / "curve.json")])
     assert not (tmp_path / "curve.json").exists()
     (tmp_path / "taken").write_text("")
-    with pytest.raises(SystemExit, match="exists and is not a directory"):
+    with pytest.raises(SystemExit, match="exists and is not a folder"):
         lc.main(["--checkpoint", "run", "--out", str(tmp_path / "taken")])
 
 
