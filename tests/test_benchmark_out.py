@@ -4,16 +4,17 @@ import pytest
 
 from tests.benchmark_scripts import load_benchmark
 
-# script -> the arguments it needs besides --out. Each writes its figures into the folder.
+# script -> (the arguments it needs besides --out, the functions that measure). Each writes
+# its figures into the folder.
 FOLDER_OUT_SCRIPTS = {
-    "env_throughput": [],
-    "eval_throughput": [],
-    "latency": [],
-    "learning_curve": ["--checkpoint", "run"],
-    "pdtd_loss": [],
-    "render_throughput": [],
-    "scaling": [],
-    "train_throughput": [],
+    "env_throughput": ([], ["bench"]),
+    "eval_throughput": ([], ["random_policy_of"]),
+    "latency": ([], ["bench_config"]),
+    "learning_curve": (["--checkpoint", "run"], ["learning_curve"]),
+    "pdtd_loss": ([], ["_time"]),
+    "render_throughput": ([], ["bench_render"]),
+    "scaling": ([], ["measure"]),
+    "train_throughput": ([], ["measure", "time_steps"]),
 }
 
 
@@ -37,10 +38,11 @@ def test_a_bad_out_fails_before_any_measurement(script, tmp_path, monkeypatch):
     check must come first: anything it did before (a compile, a rollout) would show up as a
     different error or as seconds of work, so the measuring functions are made to fail."""
     module = load_benchmark(script)
-    for name in ("bench", "measure", "learning_curve", "evaluate", "bench_render", "time_steps"):
-        if callable(getattr(module, name, None)):
-            monkeypatch.setattr(module, name, lambda *a, **k: pytest.fail(f"{script} measured despite a bad --out"))
-    argv = FOLDER_OUT_SCRIPTS[script] + ["--out", str(tmp_path / "figures.json")]
+    extra_args, measuring = FOLDER_OUT_SCRIPTS[script]
+    for name in measuring:
+        assert callable(getattr(module, name, None)), f"{script}.{name} is gone: name what measures now"
+        monkeypatch.setattr(module, name, lambda *a, **k: pytest.fail(f"{script} measured despite a bad --out"))
+    argv = extra_args + ["--out", str(tmp_path / "figures.json")]
     with pytest.raises(SystemExit, match="--out .*figures.json: names a folder"):
         module.main(argv)
     assert not (tmp_path / "figures.json").exists()
