@@ -5,8 +5,9 @@ and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curv
 which wrote one JSON per run. There are three studies of every policy below: `spatial`
 (sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12), and one of
 the policies the claims compare (no MeanFlow or SnapFlow): `long` (seeds 42 and 43 in
-session 13, seed 44 in session 15); every policy has the three training seeds 42, 43 and
-44. This script reads those files at one checkpoint step per policy and prints, per
+session 13, seed 44 in session 15), and `spatial16k` (sessions 15-18: the same policies on
+spatial trained 16,000 steps, read there, and post-trained 4000 steps from those flow
+runs); every policy has the three training seeds 42, 43 and 44. This script reads those files at one checkpoint step per policy and prints, per
 policy, every seed's counts and their sum, then the paper's five claims as two-proportion
 z-tests on the summed counts. Nothing is recomputed: it only tabulates.
 
@@ -14,6 +15,7 @@ z-tests on the summed counts. Nothing is recomputed: it only tabulates.
     PYTHONPATH=. python benchmarks/cpu_study.py --study object     # docs/results/cpu_learning_object
     PYTHONPATH=. python benchmarks/cpu_study.py --study goal       # docs/results/cpu_learning_goal
     PYTHONPATH=. python benchmarks/cpu_study.py --study long       # docs/results/cpu_learning_long
+    PYTHONPATH=. python benchmarks/cpu_study.py --study spatial16k # docs/results/cpu_16k
     PYTHONPATH=. python benchmarks/cpu_study.py --dir D --out study.json
 
 Counts are success / moved / raised / other raised (the evaluator's milestones: moved or
@@ -36,6 +38,7 @@ DEFAULT_DIR = ROOT / "docs" / "results" / "cpu_learning_spatial"
 OBJECT_DIR = ROOT / "docs" / "results" / "cpu_learning_object"
 GOAL_DIR = ROOT / "docs" / "results" / "cpu_learning_goal"
 LONG_DIR = ROOT / "docs" / "results" / "cpu_learning_long"
+SPATIAL_16K_DIR = ROOT / "docs" / "results" / "cpu_16k"
 MILESTONES = ("successes", *evaluate.MILESTONES)  # the evaluator's counts, in its order
 
 
@@ -80,11 +83,18 @@ GOAL_POLICIES = OBJECT_POLICIES
 # which no claim compares.
 LONG_POLICIES = tuple(p for p in OBJECT_POLICIES if p.key not in ("meanflow", "snapflow"))
 
+# The 16,000-step study on spatial (sessions 15-18) trains the long study's policies twice
+# as long: the ones trained from scratch are read at their last checkpoint, the post-training
+# rows (4000 steps from the 16,000-step flow run of their seed) as before.
+SPATIAL_16K_POLICIES = tuple(dataclasses.replace(p, step=16000) if p.step == 8000 else p
+                             for p in LONG_POLICIES)
+
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),
     "object": (OBJECT_DIR, OBJECT_POLICIES),
     "goal": (GOAL_DIR, GOAL_POLICIES),
     "long": (LONG_DIR, LONG_POLICIES),
+    "spatial16k": (SPATIAL_16K_DIR, SPATIAL_16K_POLICIES),
 }
 
 # The paper's claims as (claim, policy expected better, policy expected worse).
