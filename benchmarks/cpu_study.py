@@ -3,13 +3,14 @@
 Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
 which wrote one JSON per run. There are three studies of every policy below: `spatial`
-(sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12), and one of
+(sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12), and two of
 the policies the claims compare (no MeanFlow or SnapFlow): `long` (seeds 42 and 43 in
-session 13, seed 44 in session 15), and `spatial16k` (sessions 15-18: the same policies on
-spatial trained 16,000 steps, read there, and post-trained 4000 steps from those flow
-runs); every policy has the three training seeds 42, 43 and 44. This script reads those files at one checkpoint step per policy and prints, per
-policy, every seed's counts and their sum, then the paper's five claims as two-proportion
-z-tests on the summed counts. Nothing is recomputed: it only tabulates.
+session 13, seed 44 in session 15) and `spatial16k` (sessions 15-18: the spatial policies
+trained 16,000 steps and read there, the post-training rows 4000 steps from those flow
+runs); every policy has the three training seeds 42, 43 and 44. This script reads those
+files at one checkpoint step per policy and prints, per policy, every seed's counts and
+their sum, then the paper's five claims as two-proportion z-tests on the summed counts.
+Nothing is recomputed: it only tabulates.
 
     PYTHONPATH=. python benchmarks/cpu_study.py                    # docs/results/cpu_learning_spatial
     PYTHONPATH=. python benchmarks/cpu_study.py --study object     # docs/results/cpu_learning_object
