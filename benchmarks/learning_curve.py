@@ -126,7 +126,10 @@ def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes
               + f"; {point['seconds']:.0f} s)", flush=True)
     return {
         "benchmark": "learning_curve", "run": str(run_dir), "device": jax.devices()[0].device_kind,
-        "backend": backend, "method": first.method, "num_steps": num_steps, "use_ema": use_ema, "seed": seed,
+        # The steps actually integrated (the method's default where none was asked for), so a
+        # reader of the file never has to guess what `None` meant.
+        "backend": backend, "method": first.method,
+        "num_steps": first.default_num_steps() if num_steps is None else num_steps, "use_ema": use_ema, "seed": seed,
         "episodes_per_task": episodes_per_task, "replan_steps": replan_steps, "compile_s": round(compile_s, 1),
         "points": points,
     }
@@ -168,7 +171,7 @@ def main(argv=None) -> int:
     table = markdown(curve)
     (out / "learning_curve.md").write_text(
         f"# Learning curve of `{curve['run']}`\n\n{curve['method']}"
-        + (f" (NFE = {curve['num_steps']})" if curve["num_steps"] else "")
+        + f" (NFE = {curve['num_steps']})"
         + f", {curve['episodes_per_task']} episodes per task, "
         f"seed {curve['seed']}, {curve['device']} ({curve['backend']}); success and milestones in % of "
         f"episodes (docs/evaluate.md)\n\n{table}\n")

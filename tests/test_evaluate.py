@@ -153,6 +153,7 @@ def test_learning_curve_evaluates_every_checkpoint_like_the_evaluator(tiny_run, 
     curve = lc.learning_curve(tiny_run, suites="spatial", episodes_per_task=1, seed=3)
     assert [p["step"] for p in curve["points"]] == [100, 200]
     policies = {step: load_policy(tiny_run, step=step) for step in (100, 200)}
+    assert curve["num_steps"] == policies[100].default_num_steps()  # the steps used, not None
     assert seen == pytest.approx([checksum(policies[100].params), checksum(policies[200].params)])
     assert seen[0] != pytest.approx(seen[1])  # the two checkpoints really differ
     monkeypatch.setattr(evaluate, "evaluate_suite_c", real)
