@@ -2,12 +2,12 @@
 
 Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
-which wrote one JSON per run. There are three studies of every policy below: `spatial`
-(sessions 4-8), `object` (sessions 9 and 10) and `goal` (sessions 11 and 12), and two of
-the policies the claims compare (no MeanFlow or SnapFlow): `long` (seeds 42 and 43 in
-session 13, seed 44 in session 15) and `spatial16k` (sessions 15-18: the spatial policies
-trained 16,000 steps and read there, the post-training rows 4000 steps from those flow
-runs); every policy has the three training seeds 42, 43 and 44. This script reads those
+which wrote one JSON per run. There are four studies of every policy below: `spatial`
+(sessions 4-8), `object` (sessions 9 and 10), `goal` (sessions 11 and 12) and `spatial16k`
+(sessions 15-19: the spatial policies trained 16,000 steps and read there, the
+post-training rows 4000 steps from those flow runs), and one of the policies the claims
+compare (no MeanFlow or SnapFlow): `long` (seeds 42 and 43 in session 13, seed 44 in
+session 15); every policy has the three training seeds 42, 43 and 44. This script reads those
 files at one checkpoint step per policy and prints, per policy, every seed's counts and
 their sum, then the paper's five claims as two-proportion z-tests on the summed counts.
 Nothing is recomputed: it only tabulates.
@@ -84,11 +84,11 @@ GOAL_POLICIES = OBJECT_POLICIES
 # which no claim compares.
 LONG_POLICIES = tuple(p for p in OBJECT_POLICIES if p.key not in ("meanflow", "snapflow"))
 
-# The 16,000-step study on spatial (sessions 15-18) trains the long study's policies twice
-# as long: the ones trained from scratch are read at their last checkpoint, the post-training
-# rows (4000 steps from the 16,000-step flow run of their seed) as before.
+# The 16,000-step study on spatial (sessions 15-19) trains every policy twice as long: the
+# ones trained from scratch are read at their last checkpoint, the post-training rows (4000
+# steps from the 16,000-step flow run of their seed) as before.
 SPATIAL_16K_POLICIES = tuple(dataclasses.replace(p, step=16000) if p.step == 8000 else p
-                             for p in LONG_POLICIES)
+                             for p in OBJECT_POLICIES)
 
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),
