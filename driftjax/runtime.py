@@ -95,7 +95,7 @@ def load_policy(run_dir, *, step: int | None = None, use_ema: bool = True, dtype
     """
     run_dir = pathlib.Path(run_dir)
     meta = ckpt_lib.load_run_meta(run_dir, step)
-    saved = dict(meta["model_config"])
+    saved = models.saved_model_fields(meta["model_config"])
     if dtype:
         saved["dtype"] = dtype
     model_config = models.ModelConfig(**saved)

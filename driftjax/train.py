@@ -54,7 +54,21 @@ def model_config_from(config: ml_collections.ConfigDict) -> models.ModelConfig:
         overrides["max_token_len"] = config.model.max_token_len
     if config.model.image_size:
         overrides["image_size"] = config.model.image_size
+    # .get: config files written before the field existed lack it.
+    overrides["time_embedding"] = config.model.get("time_embedding", "") or (
+        "smooth" if config.method == "meanflow" else "pi05")
     return models.get_preset(preset, **overrides)
+
+
+def check_same_time_embedding(run_dir, saved_model_config: dict, model_config: models.ModelConfig) -> None:
+    """Refuses to resume a run with another time embedding than it was trained with: the
+    config's ``model.time_embedding = ""`` resolves per method, and runs written before the
+    field existed were trained with pi05's, so the same command line can mean another one."""
+    saved = models.saved_model_fields(saved_model_config)["time_embedding"]
+    if saved != model_config.time_embedding:
+        raise TrainingError(
+            f"{run_dir} was trained with model.time_embedding={saved!r}, this run would use "
+            f"{model_config.time_embedding!r}: pass --config.model.time_embedding={saved} to resume it")
 
 
 def run_dir_from(config: ml_collections.ConfigDict) -> pathlib.Path:
@@ -73,6 +87,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise TrainingError(f"drift.geometry must be pdtd | chunk | step, got {config.drift.geometry!r}")
     if config.init.expert not in ("fresh", "keep"):
         raise TrainingError(f"init.expert must be fresh | keep, got {config.init.expert!r}")
+    if config.model.get("time_embedding", "") not in ("", *models.TIME_EMBEDDINGS):
+        raise TrainingError(f"model.time_embedding must be '' | {' | '.join(models.TIME_EMBEDDINGS)}, "
+                            f"got {config.model.time_embedding!r}")
     if not config.data.path and not config.data.generate:
         raise TrainingError("data.path is empty: give a LeRobot dataset directory (or set data.generate)")
     if config.train.steps < 1 or config.train.batch_size < 1:
@@ -172,7 +189,7 @@ def initial_params(config, model_config, key, mesh, param_sh):
 def load_run_params(run_dir: pathlib.Path, model_config, mesh):
     """EMA params of a driftjax run's latest checkpoint, checked against ``model_config``."""
     meta = ckpt_lib.load_run_meta(run_dir)
-    saved_model = meta["model_config"]
+    saved_model = models.saved_model_fields(meta["model_config"])
     current = dataclasses.asdict(model_config)
     diffs = {
         k: (saved_model.get(k), v) for k, v in current.items() if k not in ("dtype", "remat", "name", "unroll_layers") and saved_model.get(k) != v
@@ -439,6 +456,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     if latest is not None:
         meta = checkpointer.read_meta(latest)
         ckpt_lib.check_compatible(meta["config"], config_json)
+        check_same_time_embedding(run_dir, meta["model_config"], model_config)
     t_setup = time.perf_counter()
     data_path = prepare_data(config, model_config.image_size)
     dataset = LeRobotDataset(data_path)

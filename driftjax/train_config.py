@@ -18,6 +18,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.action_horizon = 10  # H
     c.model.max_token_len = 0  # 0 keeps the preset's
     c.model.image_size = 0  # camera resolution in px; 0 keeps the preset's
+    # Time inputs' embedding: pi05 | smooth | "" (smooth for meanflow, whose target
+    # differentiates through its time inputs; pi05, openpi's, for every other method).
+    c.model.time_embedding = ""
 
     c.drift = ml_collections.ConfigDict()
     c.drift.geometry = "pdtd"  # pdtd | chunk | step

@@ -281,6 +281,25 @@ def test_extra_time_inputs_start_at_zero(params, prefix):
         jax.eval_shape(lambda p: M.time_condition(p, CFG, t, method="snapflow", second=t), params)
 
 
+def test_the_smooth_time_embedding_flattens_the_time_derivative(params):
+    """MeanFlow's target holds du/dt: under pi05's embedding (periods down to 0.004) the
+    adaRMS condition's slope in t is steep, under the smooth one (periods from 1) it is not;
+    both embed the same params, and old checkpoints' configs load as pi05."""
+    t = jnp.array([0.2, 0.5, 0.8])
+    slopes = {}
+    for name in M.TIME_EMBEDDINGS:
+        cfg = CFG.replace(time_embedding=name)
+        cond, slope = jax.jvp(lambda t: M.time_condition(params, cfg, t), (t,), (jnp.ones_like(t),))
+        assert np.all(np.isfinite(np.asarray(slope))), name
+        slopes[name] = float(jnp.sqrt(jnp.mean(jnp.square(slope))))
+    assert CFG.time_embedding == "pi05"
+    assert slopes["smooth"] < 0.05 * slopes["pi05"], slopes
+    with pytest.raises(ValueError, match="time_embedding"):
+        CFG.replace(time_embedding="steep")
+    assert M.saved_model_fields({"width": 3}) == {"time_embedding": "pi05", "width": 3}
+    assert M.saved_model_fields({"time_embedding": "smooth"})["time_embedding"] == "smooth"
+
+
 @pytest.mark.parametrize("method", M.METHODS)
 def test_every_head_trains_a_step_and_samples(trained, method):
     r = trained[method]

@@ -1,5 +1,6 @@
 """The training job: configs, resumption after a kill, sharding, checkpoint and NaN safety."""
 
+import dataclasses
 import os
 import pathlib
 import signal
@@ -61,6 +62,33 @@ def test_config_names_paths_and_overrides():
     assert by_path.name == "tiny"
     libero, _ = configlib.parse_config_args(["--config", "libero.py", "--config.init.from=/x"])
     assert libero.model.preset == "pi05" and libero.drift.num_siblings == 8 and libero.init["from"] == "/x"
+
+
+def test_the_time_embedding_is_smooth_for_meanflow_unless_asked_and_a_resume_keeps_it():
+    """model.time_embedding "" resolves to smooth for meanflow (its target differentiates
+    through the time inputs) and to openpi's pi05 otherwise; a run saved without the field
+    was trained with pi05, and resuming it with another is an error, not a silent change."""
+    def resolved(*overrides):
+        config, _ = configlib.parse_config_args(["--config", "tiny", *overrides])
+        return train.model_config_from(config)
+
+    assert resolved("--config.method=meanflow").time_embedding == "smooth"
+    assert resolved("--config.method=flow").time_embedding == "pi05"
+    assert resolved("--config.method=drift").time_embedding == "pi05"
+    assert resolved("--config.method=meanflow", "--config.model.time_embedding=pi05").time_embedding == "pi05"
+    old_config, _ = configlib.parse_config_args(["--config", "tiny", "--config.method=meanflow"])
+    with old_config.unlocked():
+        del old_config.model["time_embedding"]  # a config file written before the field existed
+    assert train.model_config_from(old_config).time_embedding == "smooth"
+    meanflow = resolved("--config.method=meanflow")
+    legacy = {k: v for k, v in dataclasses.asdict(meanflow).items() if k != "time_embedding"}
+    with pytest.raises(train.TrainingError, match="time_embedding='pi05'"):
+        train.check_same_time_embedding("run", legacy, meanflow)
+    train.check_same_time_embedding("run", legacy, resolved("--config.method=flow"))  # pi05 both: fine
+    train.check_same_time_embedding("run", {**legacy, "time_embedding": "smooth"}, meanflow)
+    bad, _ = configlib.parse_config_args(["--config", "tiny", "--config.model.time_embedding=steep"])
+    with pytest.raises(train.TrainingError, match="time_embedding must be"):
+        train.validate(bad)
 
 
 def _demo_config(path):

@@ -4,7 +4,7 @@ Everything is a pure function of a params pytree laid out like openpi's (see doc
 """
 
 from driftjax.models import interop, tokenizer
-from driftjax.models.config import PRESETS, ModelConfig, get_preset
+from driftjax.models.config import PRESETS, TIME_EMBEDDINGS, ModelConfig, get_preset, saved_model_fields
 from driftjax.models.interop import params_from_openpi, params_to_openpi
 from driftjax.models.policy import (
     METHODS,
@@ -41,6 +41,7 @@ __all__ = [
     "ModelConfig",
     "Observation",
     "PrefixCache",
+    "TIME_EMBEDDINGS",
     "backbone_mask",
     "backbone_params",
     "check_observation",
@@ -65,6 +66,7 @@ __all__ = [
     "reinit_action_expert",
     "sample_actions",
     "sample_from_cache",
+    "saved_model_fields",
     "time_condition",
     "tokenize_prompt",
     "tokenizer",

@@ -17,6 +17,11 @@ DTYPES = ("float32", "bfloat16")
 PALIGEMMA_VOCAB_SIZE = 257_152
 
 
+# (min_period, max_period) of the time inputs' sine-cosine embedding, in units of flow time.
+# pi0.5's reaches down to 0.004 (slopes up to ~1,600 per unit time); the smooth one to 1.
+TIME_EMBEDDINGS = {"pi05": (4e-3, 4.0), "smooth": (1.0, 100.0)}
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """Sizes of the three towers and the action interface.
@@ -58,6 +63,10 @@ class ModelConfig:
     # Drift head: actions = noise - F(noise, t=1) ("residual", the exact 1-step Euler map of
     # the flow parameterization) or actions = F(noise, t=1) ("direct").
     drift_parameterization: str = "residual"
+    # Sine-cosine embedding of the flow-family time inputs (TIME_EMBEDDINGS: its period
+    # range). "pi05" is openpi's; "smooth" has no steep features, which MeanFlow needs: its
+    # target differentiates the network through its time inputs (docs/model.md).
+    time_embedding: str = "pi05"
 
     def __post_init__(self):
         if self.dtype not in DTYPES:
@@ -66,6 +75,8 @@ class ModelConfig:
             raise ValueError(
                 f"drift_parameterization must be 'residual' or 'direct', got {self.drift_parameterization!r}"
             )
+        if self.time_embedding not in TIME_EMBEDDINGS:
+            raise ValueError(f"time_embedding must be one of {sorted(TIME_EMBEDDINGS)}, got {self.time_embedding!r}")
         if self.num_heads % self.num_kv_heads:
             raise ValueError(f"num_heads={self.num_heads} not divisible by num_kv_heads={self.num_kv_heads}")
         if self.head_dim % 2:
@@ -174,3 +185,13 @@ def get_preset(name: str, **overrides) -> ModelConfig:
     if unknown:
         raise ValueError(f"unknown ModelConfig fields {sorted(unknown)}")
     return dataclasses.replace(cfg, **overrides) if overrides else cfg
+
+
+# Fields added after checkpoints were first written, with the value every checkpoint that
+# lacks them was trained with (a plain dataclass default could change and load them wrong).
+_FIELDS_BEFORE_THEY_EXISTED = {"time_embedding": "pi05"}
+
+
+def saved_model_fields(saved: dict) -> dict:
+    """A checkpoint's saved ModelConfig fields, completed with the values of fields it predates."""
+    return {**_FIELDS_BEFORE_THEY_EXISTED, **saved}

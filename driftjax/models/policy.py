@@ -34,13 +34,12 @@ import jax.numpy as jnp
 
 from driftjax.models import gemma, siglip
 from driftjax.models import layers as L
-from driftjax.models.config import ModelConfig
+from driftjax.models.config import TIME_EMBEDDINGS, ModelConfig
 
 METHODS = ("drift", "flow", "meanflow", "snapflow")
 # Method-specific second-time MLPs (both zero-initialised at the output, so training starts
 # from the plain flow network).
 EXTRA_TIME_MLP = {"meanflow": "interval_mlp", "snapflow": "target_time_mlp"}
-TIME_MIN_PERIOD, TIME_MAX_PERIOD = 4e-3, 4.0
 
 
 @flax.struct.dataclass
@@ -311,8 +310,9 @@ def encode_prefix(params: dict, config: ModelConfig, obs: Observation) -> Prefix
 # Action expert.
 
 
-def _time_mlp(params: dict, name: str, t: jax.Array, width: int, *, final_swish: bool) -> jax.Array:
-    emb = L.posemb_sincos(t, width, TIME_MIN_PERIOD, TIME_MAX_PERIOD)
+def _time_mlp(params: dict, name: str, t: jax.Array, width: int, *, final_swish: bool,
+              periods: tuple[float, float]) -> jax.Array:
+    emb = L.posemb_sincos(t, width, *periods)
     x = jax.nn.swish(L.dense(params[f"{name}_in"], emb))
     x = L.dense(params[f"{name}_out"], x)
     return jax.nn.swish(x) if final_swish else x
@@ -326,7 +326,8 @@ def time_condition(params: dict, config: ModelConfig, t: jax.Array, *, method: s
     """
     _check_method(method)
     t = jnp.atleast_1d(jnp.asarray(t, jnp.float32))
-    cond = _time_mlp(params, "time_mlp", t, config.expert_width, final_swish=True)
+    periods = TIME_EMBEDDINGS[config.time_embedding]
+    cond = _time_mlp(params, "time_mlp", t, config.expert_width, final_swish=True, periods=periods)
     if method in EXTRA_TIME_MLP:
         if second is None:
             raise ValueError(f"method {method!r} needs its second time input")
@@ -337,7 +338,7 @@ def time_condition(params: dict, config: ModelConfig, t: jax.Array, *, method: s
                 "or adapt a checkpoint with convert_params"
             )
         second = jnp.broadcast_to(jnp.asarray(second, jnp.float32), t.shape)
-        cond = cond + _time_mlp(params, name, second, config.expert_width, final_swish=False)
+        cond = cond + _time_mlp(params, name, second, config.expert_width, final_swish=False, periods=periods)
     return cond
 
 
