@@ -289,7 +289,7 @@ def test_the_smooth_time_embedding_flattens_the_time_derivative(params):
     slopes = {}
     for name in M.TIME_EMBEDDINGS:
         cfg = CFG.replace(time_embedding=name)
-        cond, slope = jax.jvp(lambda t: M.time_condition(params, cfg, t), (t,), (jnp.ones_like(t),))
+        _, slope = jax.jvp(lambda t: M.time_condition(params, cfg, t), (t,), (jnp.ones_like(t),))
         assert np.all(np.isfinite(np.asarray(slope))), name
         slopes[name] = float(jnp.sqrt(jnp.mean(jnp.square(slope))))
     assert CFG.time_embedding == "pi05"
