@@ -149,7 +149,7 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
     finally:
         loader.close()
     mb = inputs.model_batch(raw, cfg, policy.tokenizer)
-    steps = policy.default_num_steps() if num_steps is None else num_steps
+    steps = policy.num_steps_or_default(num_steps)
 
     @jax.jit
     def generate(params, obs, key):

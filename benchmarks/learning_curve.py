@@ -126,10 +126,9 @@ def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes
               + f"; {point['seconds']:.0f} s)", flush=True)
     return {
         "benchmark": "learning_curve", "run": str(run_dir), "device": jax.devices()[0].device_kind,
-        # The steps actually integrated (the method's default where none was asked for), so a
-        # reader of the file never has to guess what `None` meant.
-        "backend": backend, "method": first.method,
-        "num_steps": first.default_num_steps() if num_steps is None else num_steps, "use_ema": use_ema, "seed": seed,
+        # The steps actually integrated, so a reader of the file never has to guess what `None` meant.
+        "backend": backend, "method": first.method, "num_steps": first.num_steps_or_default(num_steps),
+        "use_ema": use_ema, "seed": seed,
         "episodes_per_task": episodes_per_task, "replan_steps": replan_steps, "compile_s": round(compile_s, 1),
         "points": points,
     }

@@ -107,7 +107,7 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
     heads, head_lens = inputs.prompt_heads([t.instruction for t in suite.tasks], max_len=cfg.max_token_len)
     heads, head_lens = jnp.asarray(heads), jnp.asarray(head_lens)
     stats_s, stats_a = policy.norm_stats["state"], policy.norm_stats["actions"]
-    steps = policy.default_num_steps() if num_steps is None else num_steps
+    steps = policy.num_steps_or_default(num_steps)
     method = policy.method
 
     def init(task_ids, states, keys):

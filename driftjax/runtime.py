@@ -49,9 +49,13 @@ class LoadedPolicy:
         """Integration steps: 1 for one-step heads, else the config's eval setting (10)."""
         return 1 if self.method in ("drift", "meanflow", "snapflow") else int(self.config["eval"]["num_steps"])
 
+    def num_steps_or_default(self, num_steps: int | None) -> int:
+        """The integration steps a caller asked for, or the method's default where it asked for none."""
+        return self.default_num_steps() if num_steps is None else int(num_steps)
+
     def sample_normalized(self, obs: models.Observation, key: jax.Array, *, num_steps: int | None = None) -> jax.Array:
         """(B, H, 32) chunks in the normalized action space."""
-        steps = self.default_num_steps() if num_steps is None else num_steps
+        steps = self.num_steps_or_default(num_steps)
         return models.sample_actions(self.params, self.model_config, obs, key, method=self.method, num_steps=steps)
 
     def observation(self, images: Sequence[np.ndarray], state: np.ndarray, prompt: str):
