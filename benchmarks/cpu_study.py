@@ -4,8 +4,9 @@ Each policy of the study (docs/results.md, "CPU learning study") was trained onc
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
 which wrote one JSON per run. There are four studies of every policy below: `spatial`
 (sessions 4-8), `object` (sessions 9 and 10), `goal` (sessions 11 and 12) and `spatial16k`
-(sessions 15-19: the spatial policies trained 16,000 steps and read there, the
-post-training rows 4000 steps from those flow runs), and one of the policies the claims
+(sessions 15-20: the spatial policies trained 16,000 steps and read there, the
+post-training rows 4000 steps from those flow runs, and MeanFlow once more with the smooth
+time embedding), and one of the policies the claims
 compare (no MeanFlow or SnapFlow): `long` (seeds 42 and 43 in session 13, seed 44 in
 session 15); every policy has the three training seeds 42, 43 and 44. This script reads those
 files at one checkpoint step per policy and prints, per policy, every seed's counts and
@@ -87,8 +88,13 @@ LONG_POLICIES = tuple(p for p in OBJECT_POLICIES if p.key not in ("meanflow", "s
 # The 16,000-step study on spatial (sessions 15-19) trains every policy twice as long: the
 # ones trained from scratch are read at their last checkpoint, the post-training rows (4000
 # steps from the 16,000-step flow run of their seed) as before.
-SPATIAL_16K_POLICIES = tuple(dataclasses.replace(p, step=16000) if p.step == 8000 else p
-                             for p in OBJECT_POLICIES)
+# It also holds MeanFlow with the smooth time embedding (session 19's fix, the default for
+# MeanFlow since), beside the runs with pi0.5's embedding, which measure the instability.
+_MEANFLOW_SMOOTH = Policy("meanflow-smooth", "MeanFlow, 1 step, smooth time embedding", 16000,
+                          _seeds("curve_meanflow_smooth", suffixed_42=True))
+SPATIAL_16K_POLICIES = tuple(q for p in OBJECT_POLICIES
+                             for q in ((dataclasses.replace(p, step=16000) if p.step == 8000 else p,)
+                                       + ((_MEANFLOW_SMOOTH,) if p.key == "meanflow" else ())))
 
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),

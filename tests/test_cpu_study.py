@@ -83,9 +83,12 @@ def test_the_long_study_holds_three_seeds_of_every_policy_a_claim_compares():
 
 def test_the_16k_study_reads_scratch_runs_at_16000_and_post_training_at_4000():
     steps = {p.key: p.step for p in cs.SPATIAL_16K_POLICIES}
-    assert list(steps) == [p.key for p in cs.OBJECT_POLICIES]
+    keys = [p.key for p in cs.OBJECT_POLICIES]
+    assert list(steps) == keys[:keys.index("meanflow") + 1] + ["meanflow-smooth"] + keys[keys.index("meanflow") + 1:]
+    assert steps["meanflow-smooth"] == 16000
     assert steps["flow-10"] == steps["drift-pdtd"] == steps["drift-step"] == steps["meanflow"] == 16000
     assert steps["warm-start"] == steps["post-fresh"] == steps["expert-only"] == 4000
     files = {p.key: p.files for p in cs.SPATIAL_16K_POLICIES}
     assert files["drift-chunk"][42] == "curve_drift_chunk_g8_s42.json"
     assert files["snapflow"][43] == "curve_snapflow_s43.json"
+    assert files["meanflow-smooth"][44] == "curve_meanflow_smooth_s44.json"
