@@ -253,7 +253,7 @@ class PolicyServer:
             num_steps = None
         self.policy = policy
         self.cameras = tuple(cameras)
-        self.num_steps = policy.default_num_steps() if num_steps is None else int(num_steps)
+        self.num_steps = policy.num_steps_or_default(num_steps)
         self.default_prompt = default_prompt
         self._jax = jax
         self._base_key = jax.random.key(seed)

@@ -18,6 +18,7 @@ import pytest
 
 from driftjax import msgpack_numpy
 from driftjax.data.synthetic import write_synthetic_dataset
+from driftjax.runtime import LoadedPolicy
 from driftjax.serve import BadRequest, PolicyServer, observation_from_request, short_name
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -149,6 +150,8 @@ class _FakePolicy:
     def default_num_steps(self):
         return 10
 
+    num_steps_or_default = LoadedPolicy.num_steps_or_default  # the real rule, on this fake's default
+
     def infer(self, images, state, prompt, key, *, num_steps=None):
         self.calls.append((len(images), prompt, num_steps))
         if self.mode == "raise":
@@ -161,6 +164,7 @@ def test_policy_server_replies_and_survives_internal_errors():
     policy = _FakePolicy()
     server = PolicyServer(policy, ["image", "wrist_image"], num_steps=3, seed=0, default_prompt="default")
     assert server.metadata()["num_steps"] == 3 and server.metadata()["cameras"] == ["image", "wrist_image"]
+    assert PolicyServer(policy, ["image"]).metadata()["num_steps"] == 10  # none asked: the method's default
     conn = server.open_connection()
     frame = msgpack_numpy.packb({"image": _img(0), "wrist_image": _img(1), "state": np.zeros(8)})
     for mode, expected in (("raise", "device fell over"), ("nan", "non-finite actions")):
