@@ -60,15 +60,18 @@ def model_config_from(config: ml_collections.ConfigDict) -> models.ModelConfig:
     return models.get_preset(preset, **overrides)
 
 
-def check_same_time_embedding(run_dir, saved_model_config: dict, model_config: models.ModelConfig) -> None:
-    """Refuses to resume a run with another time embedding than it was trained with: the
-    config's ``model.time_embedding = ""`` resolves per method, and runs written before the
-    field existed were trained with pi05's, so the same command line can mean another one."""
-    saved = models.saved_model_fields(saved_model_config)["time_embedding"]
-    if saved != model_config.time_embedding:
+def check_same_model(run_dir, saved_model_config: dict, model_config: models.ModelConfig) -> None:
+    """Refuses to resume a run whose resolved model is not the one it was trained with. The
+    config's structural keys are compared separately (`checkpoint.check_compatible`); this
+    compares what they resolve to, which can differ for the same command line: the config's
+    ``model.time_embedding = ""`` resolves per method, runs written before that field existed
+    were trained with pi05's, and a preset's sizes could change between versions."""
+    diffs = models.model_differences(saved_model_config, model_config)
+    if diffs:
+        hints = " ".join(f"--config.model.{k}={saved}" for k, (saved, _) in diffs.items() if k == "time_embedding")
         raise TrainingError(
-            f"{run_dir} was trained with model.time_embedding={saved!r}, this run would use "
-            f"{model_config.time_embedding!r}: pass --config.model.time_embedding={saved} to resume it")
+            f"{run_dir} was trained with another model than this run's (checkpoint, run): {diffs}"
+            + (f"; pass {hints} to resume it" if hints else ""))
 
 
 def run_dir_from(config: ml_collections.ConfigDict) -> pathlib.Path:
@@ -189,11 +192,7 @@ def initial_params(config, model_config, key, mesh, param_sh):
 def load_run_params(run_dir: pathlib.Path, model_config, mesh):
     """EMA params of a driftjax run's latest checkpoint, checked against ``model_config``."""
     meta = ckpt_lib.load_run_meta(run_dir)
-    saved_model = models.saved_model_fields(meta["model_config"])
-    current = dataclasses.asdict(model_config)
-    diffs = {
-        k: (saved_model.get(k), v) for k, v in current.items() if k not in ("dtype", "remat", "name", "unroll_layers") and saved_model.get(k) != v
-    }
+    diffs = models.model_differences(meta["model_config"], model_config)
     if diffs:
         raise TrainingError(f"init.from={run_dir}: model differs from this run's (checkpoint, run): {diffs}")
     source_method = meta["config"]["method"]
@@ -456,7 +455,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     if latest is not None:
         meta = checkpointer.read_meta(latest)
         ckpt_lib.check_compatible(meta["config"], config_json)
-        check_same_time_embedding(run_dir, meta["model_config"], model_config)
+        check_same_model(run_dir, meta["model_config"], model_config)
     t_setup = time.perf_counter()
     data_path = prepare_data(config, model_config.image_size)
     dataset = LeRobotDataset(data_path)

@@ -82,10 +82,14 @@ def test_the_time_embedding_is_smooth_for_meanflow_unless_asked_and_a_resume_kee
     assert train.model_config_from(old_config).time_embedding == "smooth"
     meanflow = resolved("--config.method=meanflow")
     legacy = {k: v for k, v in dataclasses.asdict(meanflow).items() if k != "time_embedding"}
-    with pytest.raises(train.TrainingError, match="time_embedding='pi05'"):
-        train.check_same_time_embedding("run", legacy, meanflow)
-    train.check_same_time_embedding("run", legacy, resolved("--config.method=flow"))  # pi05 both: fine
-    train.check_same_time_embedding("run", {**legacy, "time_embedding": "smooth"}, meanflow)
+    with pytest.raises(train.TrainingError, match=r"'time_embedding': \('pi05', 'smooth'\).*time_embedding=pi05 to resume"):
+        train.check_same_model("run", legacy, meanflow)
+    train.check_same_model("run", legacy, resolved("--config.method=flow"))  # pi05 both: fine
+    train.check_same_model("run", {**legacy, "time_embedding": "smooth"}, meanflow)
+    # any other resolved field that differs is refused too; compute-only ones may change
+    with pytest.raises(train.TrainingError, match=r"'width': \(.*\)}$"):
+        train.check_same_model("run", {**legacy, "time_embedding": "smooth", "width": meanflow.width + 8}, meanflow)
+    train.check_same_model("run", {**legacy, "time_embedding": "smooth", "dtype": "bfloat16", "remat": False}, meanflow)
     bad, _ = configlib.parse_config_args(["--config", "tiny", "--config.model.time_embedding=steep"])
     with pytest.raises(train.TrainingError, match="time_embedding must be"):
         train.validate(bad)
@@ -95,6 +99,17 @@ def _demo_config(path):
     config, _ = configlib.parse_config_args(["--config", "tiny", f"--config.data.path={path}",
                                              "--config.data.generate=True", "--config.data.generate_suites=spatial"])
     return config
+
+
+def test_starting_from_a_run_of_another_model_is_an_error(monkeypatch):
+    """init.from refuses a parent whose architecture differs, before restoring any array."""
+    config, _ = configlib.parse_config_args(["--config", "tiny", "--config.method=flow"])
+    model_config = train.model_config_from(config)
+    saved = dataclasses.asdict(model_config)
+    parent = {"model_config": {**saved, "depth": model_config.depth + 1, "dtype": "bfloat16"}, "config": {"method": "flow"}}
+    monkeypatch.setattr(ckpt_lib, "load_run_meta", lambda run_dir: parent)
+    with pytest.raises(train.TrainingError, match=r"init.from=parent: model differs .*\{'depth': \(\d+, \d+\)\}$"):
+        train.load_run_params(pathlib.Path("parent"), model_config, mesh=None)  # dtype may differ: not named
 
 
 def test_runs_generating_the_same_dataset_at_once_never_share_files(tmp_path, monkeypatch):

@@ -4,7 +4,15 @@ Everything is a pure function of a params pytree laid out like openpi's (see doc
 """
 
 from driftjax.models import interop, tokenizer
-from driftjax.models.config import PRESETS, TIME_EMBEDDINGS, ModelConfig, get_preset, saved_model_fields
+from driftjax.models.config import (
+    COMPUTE_ONLY_FIELDS,
+    PRESETS,
+    TIME_EMBEDDINGS,
+    ModelConfig,
+    get_preset,
+    model_differences,
+    saved_model_fields,
+)
 from driftjax.models.interop import params_from_openpi, params_to_openpi
 from driftjax.models.policy import (
     METHODS,
@@ -36,6 +44,7 @@ from driftjax.models.policy import (
 from driftjax.models.tokenizer import tokenize_prompt
 
 __all__ = [
+    "COMPUTE_ONLY_FIELDS",
     "METHODS",
     "PRESETS",
     "ModelConfig",
@@ -59,6 +68,7 @@ __all__ = [
     "is_backbone_path",
     "joint_forward",
     "make_attn_mask",
+    "model_differences",
     "param_count",
     "params_from_openpi",
     "params_to_openpi",

@@ -195,3 +195,16 @@ _FIELDS_BEFORE_THEY_EXISTED = {"time_embedding": "pi05"}
 def saved_model_fields(saved: dict) -> dict:
     """A checkpoint's saved ModelConfig fields, completed with the values of fields it predates."""
     return {**_FIELDS_BEFORE_THEY_EXISTED, **saved}
+
+
+# Fields that change how the parameters are computed with, not what they compute: a run may
+# resume or start from a checkpoint with other values of these.
+COMPUTE_ONLY_FIELDS = ("name", "dtype", "remat", "unroll_layers")
+
+
+def model_differences(saved: dict, config: ModelConfig) -> dict[str, tuple]:
+    """{field: (checkpoint's value, config's value)} for every field, other than the
+    compute-only ones, in which a checkpoint's saved ModelConfig and ``config`` differ."""
+    saved = saved_model_fields(saved)
+    return {k: (saved.get(k), v) for k, v in dataclasses.asdict(config).items()
+            if k not in COMPUTE_ONLY_FIELDS and saved.get(k) != v}
