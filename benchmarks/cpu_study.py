@@ -5,12 +5,14 @@ and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curv
 which wrote one JSON per run. There are four studies of every policy below: `spatial`
 (sessions 4-8), `object` (sessions 9 and 10), `goal` (sessions 11 and 12) and `spatial16k`
 (sessions 15-20: the spatial policies trained 16,000 steps and read there, the
-post-training rows 4000 steps from those flow runs, and MeanFlow once more with the smooth
-time embedding), and one of the policies the claims
-compare (no MeanFlow or SnapFlow): `long` (seeds 42 and 43 in session 13, seed 44 in
-session 15); every policy has the three training seeds 42, 43 and 44. This script reads those
-files at one checkpoint step per policy and prints, per policy, every seed's counts and
-their sum, then the paper's five claims as two-proportion z-tests on the summed counts.
+post-training rows 4000 steps from those flow runs), and one of the policies the claims
+compare (no distillation baselines): `long` (seeds 42 and 43 in session 13, seed 44 in
+session 15); every policy has the three training seeds 42, 43 and 44. MeanFlow has two
+rows: with pi0.5's time embedding (every study's first runs, whose training diverged) and
+with the smooth one (session 20 for the 8000-step studies, its default since session 19).
+This script reads those files at one checkpoint step per policy and prints, per policy,
+every seed's counts and their sum, then the paper's five claims as two-proportion z-tests
+on the summed counts.
 Nothing is recomputed: it only tabulates.
 
     PYTHONPATH=. python benchmarks/cpu_study.py                    # docs/results/cpu_learning_spatial
@@ -61,7 +63,8 @@ def _seeds(stem: str, suffixed_42: bool) -> dict[int, str]:
 _POLICY_TABLE = (
     ("flow-10", "pi0.5 flow, 10 steps", 8000, "curve_flow10"),
     ("flow-1", "pi0.5 flow, 1 step", 8000, "curve_flow1"),
-    ("meanflow", "MeanFlow, 1 step", 8000, "curve_meanflow"),
+    ("meanflow", "MeanFlow, 1 step, pi0.5's time embedding", 8000, "curve_meanflow"),
+    ("meanflow-smooth", "MeanFlow, 1 step, smooth time embedding", 8000, "curve_meanflow_smooth"),
     ("snapflow", "SnapFlow, 1 step", 8000, "curve_snapflow"),
     ("drift-pdtd", "DriftingVLA (PDTD), G = 8", 8000, "curve_drift_pdtd_g8"),
     ("drift-chunk", "chunk-wise drifting, G = 8", 8000, "curve_drift_chunk_g8"),
@@ -71,9 +74,10 @@ _POLICY_TABLE = (
     ("expert-only", "from flow: fresh expert, backbone frozen, +4000", 4000, "curve_expert_only_g8"),
 )
 
-# In the spatial study seed 42's files predate the seed suffix, except step-wise drifting's
-# (trained later); the object study's files always carry the seed.
-POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=k == "drift-step"))
+# In the spatial study seed 42's files predate the seed suffix, except those of step-wise
+# drifting and of MeanFlow with the smooth embedding (trained later); the object study's
+# files always carry the seed.
+POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=k in ("drift-step", "meanflow-smooth")))
                  for k, label, step, stem in _POLICY_TABLE)
 OBJECT_POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=True))
                         for k, label, step, stem in _POLICY_TABLE)
@@ -81,20 +85,15 @@ OBJECT_POLICIES = tuple(Policy(k, label, step, _seeds(stem, suffixed_42=True))
 # The goal-suite study holds the same policies, its files named like the object study's.
 GOAL_POLICIES = OBJECT_POLICIES
 
-# The long-suite study (sessions 13 and 15) leaves out the two distillation baselines,
-# which no claim compares.
-LONG_POLICIES = tuple(p for p in OBJECT_POLICIES if p.key not in ("meanflow", "snapflow"))
+# The long-suite study (sessions 13 and 15) leaves out the distillation baselines, which
+# no claim compares.
+LONG_POLICIES = tuple(p for p in OBJECT_POLICIES if p.key not in ("meanflow", "meanflow-smooth", "snapflow"))
 
-# The 16,000-step study on spatial (sessions 15-19) trains every policy twice as long: the
+# The 16,000-step study on spatial (sessions 15-20) trains every policy twice as long: the
 # ones trained from scratch are read at their last checkpoint, the post-training rows (4000
 # steps from the 16,000-step flow run of their seed) as before.
-# It also holds MeanFlow with the smooth time embedding (session 19's fix, the default for
-# MeanFlow since), beside the runs with pi0.5's embedding, which measure the instability.
-_MEANFLOW_SMOOTH = Policy("meanflow-smooth", "MeanFlow, 1 step, smooth time embedding", 16000,
-                          _seeds("curve_meanflow_smooth", suffixed_42=True))
-SPATIAL_16K_POLICIES = tuple(q for p in OBJECT_POLICIES
-                             for q in ((dataclasses.replace(p, step=16000) if p.step == 8000 else p,)
-                                       + ((_MEANFLOW_SMOOTH,) if p.key == "meanflow" else ())))
+SPATIAL_16K_POLICIES = tuple(dataclasses.replace(p, step=16000) if p.step == 8000 else p
+                             for p in OBJECT_POLICIES)
 
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),

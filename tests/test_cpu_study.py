@@ -64,6 +64,11 @@ def test_the_object_study_names_its_seed_42_files_with_the_suffix():
     assert files["drift-pdtd"][44] == "curve_drift_pdtd_g8_s44.json"
     assert files["drift-step"][42] == "curve_drift_step_g8_s42.json"
     assert files["meanflow"][42] == "curve_meanflow_s42.json"
+    assert files["meanflow-smooth"][42] == "curve_meanflow_smooth_s42.json"
+    # the spatial study's seed-42 MeanFlow file predates the suffix, the smooth one does not
+    spatial = {p.key: p.files for p in cs.POLICIES}
+    assert spatial["meanflow"][42] == "curve_meanflow.json"
+    assert spatial["meanflow-smooth"][42] == "curve_meanflow_smooth_s42.json"
 
 
 def test_the_goal_study_holds_every_policy_of_the_object_study():
@@ -75,7 +80,7 @@ def test_the_goal_study_holds_every_policy_of_the_object_study():
 
 def test_the_long_study_holds_three_seeds_of_every_policy_a_claim_compares():
     files = {p.key: p.files for p in cs.LONG_POLICIES}
-    assert list(files) == [p.key for p in cs.OBJECT_POLICIES if p.key not in ("meanflow", "snapflow")]
+    assert list(files) == [p.key for p in cs.OBJECT_POLICIES if p.key not in ("meanflow", "meanflow-smooth", "snapflow")]
     assert {k for _, better, worse in cs.CLAIMS for k in (better, worse)} <= set(files)
     assert all(sorted(f) == [42, 43, 44] for f in files.values())
     assert files["flow-1"][44] == "curve_flow1_s44.json"
@@ -83,8 +88,7 @@ def test_the_long_study_holds_three_seeds_of_every_policy_a_claim_compares():
 
 def test_the_16k_study_reads_scratch_runs_at_16000_and_post_training_at_4000():
     steps = {p.key: p.step for p in cs.SPATIAL_16K_POLICIES}
-    keys = [p.key for p in cs.OBJECT_POLICIES]
-    assert list(steps) == keys[:keys.index("meanflow") + 1] + ["meanflow-smooth"] + keys[keys.index("meanflow") + 1:]
+    assert list(steps) == [p.key for p in cs.OBJECT_POLICIES]
     assert steps["meanflow-smooth"] == 16000
     assert steps["flow-10"] == steps["drift-pdtd"] == steps["drift-step"] == steps["meanflow"] == 16000
     assert steps["warm-start"] == steps["post-fresh"] == steps["expert-only"] == 4000
