@@ -68,10 +68,10 @@ def check_same_model(run_dir, saved_model_config: dict, model_config: models.Mod
     were trained with pi05's, and a preset's sizes could change between versions."""
     diffs = models.model_differences(saved_model_config, model_config)
     if diffs:
-        hints = " ".join(f"--config.model.{k}={saved}" for k, (saved, _) in diffs.items() if k == "time_embedding")
-        raise TrainingError(
-            f"{run_dir} was trained with another model than this run's (checkpoint, run): {diffs}"
-            + (f"; pass {hints} to resume it" if hints else ""))
+        # Only time_embedding resolves per method, so only it has a flag that restores it.
+        hint = (f"; pass --config.model.time_embedding={diffs['time_embedding'][0]} to resume it"
+                if "time_embedding" in diffs else "")
+        raise TrainingError(f"{run_dir} was trained with another model than this run's (checkpoint, run): {diffs}{hint}")
 
 
 def run_dir_from(config: ml_collections.ConfigDict) -> pathlib.Path:
