@@ -5,7 +5,6 @@ Everything is a pure function of a params pytree laid out like openpi's (see doc
 
 from driftjax.models import interop, tokenizer
 from driftjax.models.config import (
-    COMPUTE_ONLY_FIELDS,
     PRESETS,
     TIME_EMBEDDINGS,
     ModelConfig,
@@ -44,7 +43,6 @@ from driftjax.models.policy import (
 from driftjax.models.tokenizer import tokenize_prompt
 
 __all__ = [
-    "COMPUTE_ONLY_FIELDS",
     "METHODS",
     "PRESETS",
     "ModelConfig",
