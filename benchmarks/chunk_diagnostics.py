@@ -14,6 +14,9 @@ reports per action channel (normalized units, valid steps only):
     covers the demonstrated mode; equal means the chunks are no better than demos drawn
     at random;
   * ``sibling_spread``: std over G (averaged): how diverse the siblings are;
+  * ``amplitude_ratio``: mean |chunk - batch mean of demos| over ``unconditional``: 1 when
+    the chunks swing about the average action as far as the demonstrations do, below 1
+    when they are damped towards it (a policy that acts more timidly than its data);
   * ``pdtd_energy``: the PDTD drift energy of the channel at each temperature (mean F^2
     before normalization; zero when generated and demonstrated chunks agree in law);
   * the field's geometry, on the first G_train siblings (the run's G; 8 for other
@@ -71,6 +74,8 @@ def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndar
     unconditional = masked_mean(np.abs(dem - batch_mean))
     sibling_mean_error = masked_mean(np.abs(gen.mean(axis=1) - dem))
     sibling_spread = masked_mean(gen.std(axis=1))  # padded steps are 0 for every sibling
+    amplitude = masked_mean(np.abs(gen - batch_mean).mean(axis=1))
+    amplitude_ratio = amplitude / np.maximum(unconditional, 1e-12)
     steps = np.maximum(step_mask.sum(axis=1), 1)[:, None]  # (B, 1)
 
     def per_traj_error(cands):  # (B, G, H, D) -> (B, G, D): mean over valid h of |cand - demo|
@@ -85,6 +90,7 @@ def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndar
         "nearest_sibling": nearest_sibling.tolist(),
         "nearest_other_demo": nearest_other.tolist(),
         "sibling_spread": sibling_spread.tolist(),
+        "amplitude_ratio": amplitude_ratio.tolist(),
     }
 
 
@@ -187,7 +193,8 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
 
 
 def format_table(result: dict) -> str:
-    keys = ("unconditional", "sibling_mean_error", "nearest_sibling", "nearest_other_demo", "sibling_spread")
+    keys = ("unconditional", "sibling_mean_error", "nearest_sibling", "nearest_other_demo", "sibling_spread",
+            "amplitude_ratio")
     lines = ["| channel | " + " | ".join(keys) + " | pdtd energy (per rho) | demo distance ratio | demo weight (per rho) |",
              "|---" * (len(keys) + 4) + "|"]
     weights = lambda w: ", ".join(f"{v:.2g}" for v in w)  # noqa: E731

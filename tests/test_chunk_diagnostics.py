@@ -52,6 +52,19 @@ def test_unconditional_is_the_mean_absolute_deviation():
     assert s["unconditional"] == pytest.approx(want.tolist())
 
 
+def test_the_amplitude_ratio_tells_a_damped_generator_from_a_faithful_one():
+    rng = np.random.default_rng(3)
+    demo = _demo(rng)
+    mask = np.ones(demo.shape[:2], bool)
+    mask[:, 8:] = False  # padded steps, filled with junk below, must not count
+    centre = demo[:, :8].mean(axis=(0, 1))
+    faithful = np.repeat(demo[:, None], 4, axis=1)
+    damped = centre + 0.5 * (faithful - centre)  # every action halfway to the average one
+    faithful[:, :, 8:] = damped[:, :, 8:] = 1e6
+    assert cd.chunk_statistics(faithful, demo, mask, 4, rng)["amplitude_ratio"] == pytest.approx([1.0] * 4)
+    assert cd.chunk_statistics(damped, demo, mask, 4, rng)["amplitude_ratio"] == pytest.approx([0.5] * 4)
+
+
 def test_the_flow_time_profile_tells_a_time_blind_velocity_from_one_that_uses_its_time():
     import jax
     import jax.numpy as jnp
