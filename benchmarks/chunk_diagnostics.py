@@ -26,6 +26,14 @@ reports per action channel (normalized units, valid steps only):
     the single chunk-wise group (``chunk_demo_*``) for comparison. A large ratio and a
     weight near zero mean the siblings form a tight cluster that sees mostly itself.
 
+``instruction_swap`` asks whether the policy reads its instruction: each condition is given
+the instruction of another condition with a different one (same images, state and noise),
+and on those conditions it reports per channel ``effect``, mean |sibling mean with the
+swapped instruction - sibling mean with the true one| over ``unconditional`` (0: the
+instruction is ignored), and the sibling-mean error against the demo with the true
+(``error_true``) and the swapped instruction (``error_swapped``). It is null when every
+condition of the batch has the same instruction.
+
 For flow checkpoints also ``flow_time_profile``: the flow loss on the same batch at fixed
 times t (``mse``), and again with the network fed t = 1 whatever the true t
 (``mse_fed_t1``). Equal columns mean the velocity ignores its time input, which makes K
@@ -91,6 +99,43 @@ def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndar
         "nearest_other_demo": nearest_other.tolist(),
         "sibling_spread": sibling_spread.tolist(),
         "amplitude_ratio": amplitude_ratio.tolist(),
+    }
+
+
+def instruction_partners(prompts: list[str], rng: np.random.Generator) -> np.ndarray:
+    """For each of B prompts, the index of a random condition with a different prompt, or -1 if none. (B,) int."""
+    prompts = np.asarray(prompts, dtype=object)
+    partners = np.full(len(prompts), -1)
+    for i, prompt in enumerate(prompts):
+        others = np.flatnonzero(prompts != prompt)
+        if others.size:
+            partners[i] = rng.choice(others)
+    return partners
+
+
+def instruction_swap_statistics(generated: np.ndarray, swapped: np.ndarray, demo: np.ndarray,
+                                step_mask: np.ndarray, dims: int, unconditional) -> dict[str, list[float]]:
+    """How the sibling mean moves when the instruction is swapped, per channel.
+
+    Args:
+      generated, swapped: (B, G, H, D) chunks with the true and with another condition's
+        instruction (same noise); demo: (B, H, D); step_mask: (B, H) valid steps, of the
+        conditions that were swapped only; unconditional: (dims,), as `chunk_statistics`.
+    """
+    valid = step_mask.astype(bool)
+    w = valid[..., None].astype(np.float64)
+    denom = np.maximum(w.sum(axis=(0, 1)), 1.0)
+
+    def masked_mean(x):  # (B, H, D) -> (D,); padded steps may hold NaN
+        return (np.where(valid[..., None], x, 0.0) * w).sum(axis=(0, 1)) / denom
+
+    true_mean, swapped_mean = generated[..., :dims].mean(axis=1), swapped[..., :dims].mean(axis=1)
+    effect = masked_mean(np.abs(swapped_mean - true_mean)) / np.maximum(np.asarray(unconditional), 1e-12)
+    return {
+        "conditions": int(generated.shape[0]),
+        "effect": effect.tolist(),
+        "error_true": masked_mean(np.abs(true_mean - demo[..., :dims])).tolist(),
+        "error_swapped": masked_mean(np.abs(swapped_mean - demo[..., :dims])).tolist(),
     }
 
 
@@ -168,6 +213,15 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
     demo, step_mask, dim_mask = np.asarray(mb["actions"]), np.asarray(mb["step_mask"]), np.asarray(mb["dim_mask"])
     dims = int(dim_mask[0].sum())
     stats = chunk_statistics(generated, demo, step_mask, dims, np.random.default_rng(seed))
+    partners = instruction_partners(list(raw["prompt"]), np.random.default_rng(seed + 1))
+    stats["instruction_swap"] = None
+    if (partners >= 0).any():
+        swapped_raw = dict(raw, prompt=[raw["prompt"][j] if j >= 0 else p for p, j in zip(raw["prompt"], partners)])
+        swapped_obs = inputs.model_batch(swapped_raw, cfg, policy.tokenizer)["obs"]
+        swapped = np.asarray(generate(policy.params, swapped_obs, jax.random.key(seed)))  # the same noise
+        rows = partners >= 0
+        stats["instruction_swap"] = instruction_swap_statistics(
+            generated[rows], swapped[rows], demo[rows], step_mask[rows], dims, stats["unconditional"])
     field_inputs = (jnp.asarray(demo), jnp.asarray(dim_mask), jnp.asarray(step_mask))
     temperatures = tuple(policy.config["drift"]["temperatures"])
     _, metrics = pdtd_loss(jnp.asarray(generated), *field_inputs, geometry="pdtd", temperatures=temperatures)
@@ -204,6 +258,13 @@ def format_table(result: dict) -> str:
                      f"{result['pdtd_demo_distance_ratio'][d]:.2f} | {weights(result['pdtd_demo_weight'][d])} |")
     lines.append(f"| all (one chunk-wise group) |" + " |" * (len(keys) + 1) +
                  f" {result['chunk_demo_distance_ratio'][0]:.2f} | {weights(result['chunk_demo_weight'][0])} |")
+    swap = result.get("instruction_swap")
+    if swap:
+        lines += ["", f"| instruction swapped ({swap['conditions']} conditions) | " + " | ".join(result["channels"]) + " |",
+                  "|---" * (len(result["channels"]) + 1) + "|"]
+        lines += [f"| {label} | " + " | ".join(f"{v:.3f}" for v in swap[key]) + " |"
+                  for key, label in (("effect", "effect / unconditional"), ("error_true", "error, true instruction"),
+                                     ("error_swapped", "error, swapped instruction"))]
     profile = result.get("flow_time_profile")
     if profile:
         lines += ["", "| flow time t | " + " | ".join(f"{t:g}" for t in profile["t"]) + " |",

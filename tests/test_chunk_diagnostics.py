@@ -65,6 +65,31 @@ def test_the_amplitude_ratio_tells_a_damped_generator_from_a_faithful_one():
     assert cd.chunk_statistics(damped, demo, mask, 4, rng)["amplitude_ratio"] == pytest.approx([0.5] * 4)
 
 
+def test_instruction_partners_always_carry_a_different_instruction():
+    prompts = ["open the drawer"] * 3 + ["push the plate"] * 2 + ["stack the bowls"]
+    partners = cd.instruction_partners(prompts, np.random.default_rng(0))
+    assert all(prompts[j] != p for p, j in zip(prompts, partners))
+    assert (cd.instruction_partners(["one task"] * 4, np.random.default_rng(0)) == -1).all()
+
+
+def test_the_instruction_swap_tells_a_policy_that_reads_its_instruction_from_one_that_does_not():
+    rng = np.random.default_rng(5)
+    demo = _demo(rng)
+    mask = np.ones(demo.shape[:2], bool)
+    mask[:, 7:] = False
+    unconditional = cd.chunk_statistics(np.repeat(demo[:, None], 2, axis=1), demo, mask, 4, rng)["unconditional"]
+    partners = np.roll(np.arange(len(demo)), 1)
+    reader = np.repeat(demo[:, None], 4, axis=1)  # follows the instruction: the partner's demo once swapped
+    swapped = reader[partners].copy()
+    reader[:, :, 7:] = swapped[:, :, 7:] = np.nan  # past the episode end: anything
+    s = cd.instruction_swap_statistics(reader, swapped, demo, mask, 4, unconditional)
+    assert s["conditions"] == len(demo)
+    assert np.allclose(s["error_true"], 0) and all(e > 0.3 for e in s["error_swapped"])
+    assert all(e > 0.5 for e in s["effect"])  # moves as far as the demos differ, >= the unconditional
+    s = cd.instruction_swap_statistics(reader, reader, demo, mask, 4, unconditional)  # ignores it
+    assert np.allclose(s["effect"], 0) and np.allclose(s["error_swapped"], s["error_true"])
+
+
 def test_the_flow_time_profile_tells_a_time_blind_velocity_from_one_that_uses_its_time():
     import jax
     import jax.numpy as jnp
