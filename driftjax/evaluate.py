@@ -87,8 +87,13 @@ def random_policy(replan_steps: int = 5) -> RolloutPolicy:
                          name="random actions", chunk_from_obs=jax.jit(chunk_from_obs))
 
 
-def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None) -> RolloutPolicy:
-    """A trained `LoadedPolicy` seeing what a robot would: two cameras, state, instruction."""
+def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None,
+               noise_scale: float = 1.0) -> RolloutPolicy:
+    """A trained `LoadedPolicy` seeing what a robot would: two cameras, state, instruction.
+
+    ``noise_scale`` multiplies the Gaussian noise the sampler starts from (a temperature:
+    1 samples the learned distribution, 0 makes the policy deterministic).
+    """
     from driftjax import inputs  # noqa: PLC0415
     from driftjax.data import normalize, unnormalize  # noqa: PLC0415 (the loader's own transforms)
     from driftjax.models import Observation, sample_actions  # noqa: PLC0415
@@ -100,6 +105,8 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
         raise ValueError("on-device evaluation builds prompts with the byte tokenizer only")
     if replan_steps > cfg.action_horizon:
         raise ValueError(f"replan_steps={replan_steps} exceeds the action horizon {cfg.action_horizon}")
+    if not noise_scale >= 0:  # also rejects NaN
+        raise ValueError(f"noise_scale must be >= 0, got {noise_scale}")
     cameras = policy.cameras
     for cam in cameras:
         if cam not in ("image", "wrist_image"):
@@ -133,12 +140,13 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
         model_obs = Observation(images=images, image_mask=image_mask, tokens=tokens, token_mask=token_mask)
         noise = jax.vmap(
             lambda k: jax.random.normal(jax.random.fold_in(jax.random.wrap_key_data(k), t), (cfg.action_horizon, cfg.action_dim))
-        )(keys)
+        )(keys) * noise_scale
         chunk = sample_actions(params, cfg, model_obs, None, method=method, num_steps=steps, noise=noise)
         actions = unnormalize(chunk, stats_a)
         return jnp.clip(actions[:, :replan_steps, :7], -1.0, 1.0)
 
-    return RolloutPolicy(replan_steps=replan_steps, init=init, act=act, name=f"{method} ({steps} steps)",
+    temperature = "" if noise_scale == 1 else f", noise x{noise_scale:g}"
+    return RolloutPolicy(replan_steps=replan_steps, init=init, act=act, name=f"{method} ({steps} steps{temperature})",
                          chunk_from_obs=jax.jit(chunk_from_obs), params=policy.params)
 
 
@@ -432,12 +440,16 @@ def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: in
 
 def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None,
                  use_ema=True, seed=0, videos=0, chunk_size=None, expert=False, out_dir=None,
-                 backend=None, random_actions=False, policy=None) -> dict:
+                 backend=None, random_actions=False, policy=None, noise_scale=1.0) -> dict:
     """Evaluates a checkpoint (or the scripted expert, or uniform random actions) on the
     tabletop suites and writes the report (JSON + Markdown) to ``out_dir`` (default
-    ``<run_dir>/eval``). ``policy``: an already loaded `LoadedPolicy` instead of ``run_dir``."""
+    ``<run_dir>/eval``). ``policy``: an already loaded `LoadedPolicy` instead of ``run_dir``.
+    ``noise_scale``: the sampler's noise temperature (`vla_policy`); reports at another
+    scale than 1 are named ``results_seed<S>[_nfe<K>]_noise<scale>``."""
     if expert and random_actions:
         raise ValueError("expert and random_actions are exclusive")
+    if (expert or random_actions) and noise_scale != 1:
+        raise ValueError("noise_scale applies to a trained policy, not to the expert or random actions")
     from tqdm import tqdm  # noqa: PLC0415
 
     from driftjax.envs import make_suite  # noqa: PLC0415
@@ -469,7 +481,8 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         elif random_actions:
             rpolicy = random_policy(replan_steps)
         else:
-            rpolicy = vla_policy(policy, suite, replan_steps=replan_steps, num_steps=num_steps)
+            rpolicy = vla_policy(policy, suite, replan_steps=replan_steps, num_steps=num_steps,
+                                 noise_scale=noise_scale)
         chunk = chunk_size or default_chunk_size(len(suite.tasks) * episodes_per_task,
                                                  None if policy is None else policy.model_config)
         built.append((name, suite, rpolicy, chunk))
@@ -503,7 +516,7 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         "step": policy.step if policy else None,
         "policy": results[0]["policy"],
         "device": jax.devices()[0].device_kind,
-        "seed": seed, "replan_steps": replan_steps, "backend": backend, "episodes_per_task": episodes_per_task,
+        "seed": seed, "replan_steps": replan_steps, "noise_scale": noise_scale, "backend": backend, "episodes_per_task": episodes_per_task,
         "suites": results, "overall": {"successes": s, "episodes": n, "rate": s / n, "ci95": list(wilson_interval(s, n)),
                                        **{k: sum(r[k] for r in results) for k in MILESTONES}},
         "seconds": sum(r["seconds"] for r in results),
@@ -511,7 +524,7 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
     report["episodes_per_s"] = n / max(report["seconds"], 1e-9)
     table = format_table(results)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tag = f"seed{seed}" + (f"_nfe{num_steps}" if num_steps else "")
+    tag = f"seed{seed}" + (f"_nfe{num_steps}" if num_steps else "") + ("" if noise_scale == 1 else f"_noise{noise_scale:g}")
     (out_dir / f"results_{tag}.json").write_text(json.dumps(report, indent=2))
     (out_dir / f"results_{tag}.md").write_text(
         f"# Evaluation of {report['policy']}\n\ncheckpoint `{run_dir}` step {report['step']}, "
@@ -534,6 +547,9 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes-per-task", type=int, default=50)
     ap.add_argument("--replan-steps", type=int, default=5)
     ap.add_argument("--num-steps", type=int, default=None, help="flow integration steps (10: pi0.5, 1: pi0.5-1step)")
+    ap.add_argument("--noise-scale", type=float, default=1.0,
+                    help="scale of the sampler's starting noise, a temperature (1: the learned distribution, "
+                         "0: deterministic)")
     ap.add_argument("--videos", type=int, default=0, help="episodes per suite to save as GIF")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk-size", type=int, default=None, help="environments per compiled rollout")
@@ -546,11 +562,15 @@ def main(argv=None) -> int:
         ap.error("--expert and --random are exclusive")
     if not (args.expert or args.random) and not args.checkpoint:
         ap.error("--checkpoint is required (or --expert / --random)")
+    if not args.noise_scale >= 0:
+        ap.error(f"--noise-scale must be >= 0, got {args.noise_scale}")
+    if (args.expert or args.random) and args.noise_scale != 1:
+        ap.error("--noise-scale applies to a checkpoint, not to --expert / --random")
     enable_compilation_cache()
     evaluate_run(args.checkpoint, suites=args.suite, episodes_per_task=args.episodes_per_task,
                  replan_steps=args.replan_steps, num_steps=args.num_steps, use_ema=not args.no_ema,
                  seed=args.seed, videos=args.videos, chunk_size=args.chunk_size, expert=args.expert, out_dir=args.out,
-                 backend=args.backend, random_actions=args.random)
+                 backend=args.backend, random_actions=args.random, noise_scale=args.noise_scale)
     return 0
 
 

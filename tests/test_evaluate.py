@@ -239,3 +239,36 @@ def test_eval_throughput_benchmark_smoke(tmp_path):
     assert result["episodes"] == 10 and result["suites"] == ["spatial"] and result["preset"] == "tiny"
     assert 0 < result["rollout_s"] <= result["evaluate_wall_s"]
     assert (tmp_path / "results_seed0.json").is_file()
+
+
+def test_noise_scale_zero_makes_the_policy_deterministic(tiny_run):
+    """At noise scale 0 every key gives the same chunk; at 1 the keys matter; below 0 is an error."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from driftjax.envs import make_suite
+    from driftjax.runtime import load_policy
+
+    policy = load_policy(tiny_run)
+    suite = make_suite("spatial", image_size=policy.model_config.image_size)
+    rng = np.random.default_rng(0)
+    obs = {cam: jnp.asarray(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)) for cam in ("image", "wrist_image")}
+    obs["state"] = jnp.asarray(rng.normal(size=(2, 8)).astype(np.float32))
+    task_ids = jnp.array([0, 1])
+
+    def chunks(noise_scale, seed):
+        keys = jax.random.key_data(jax.random.split(jax.random.key(seed), 2))
+        rpolicy = evaluate.vla_policy(policy, suite, replan_steps=2, noise_scale=noise_scale)
+        return np.asarray(rpolicy.chunk_from_obs(policy.params, obs, task_ids, keys, 0))
+
+    assert chunks(0.0, 1).shape == (2, 2, 7)
+    np.testing.assert_allclose(chunks(0.0, 1), chunks(0.0, 2), atol=1e-6)
+    assert np.abs(chunks(1.0, 1) - chunks(1.0, 2)).max() > 1e-3
+    with pytest.raises(ValueError, match="noise_scale"):
+        evaluate.vla_policy(policy, suite, replan_steps=2, noise_scale=-0.5)
+    with pytest.raises(ValueError, match="noise_scale"):
+        evaluate.evaluate_run(None, expert=True, noise_scale=0.5)
+    for argv in (["--expert", "--noise-scale", "0.5"], ["--checkpoint", str(tiny_run), "--noise-scale", "-1"]):
+        with pytest.raises(SystemExit):
+            evaluate.main(argv)
