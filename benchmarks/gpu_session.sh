@@ -15,16 +15,19 @@
 #     every 2000 steps, and the chunk diagnostics of its final checkpoint, started as soon as
 #     flow is trained, beside the other cells' evaluations (every cell of the session keeps
 #     those checkpoints then: ~0.9 GB each at `small`; none of them comes back, their
-#     figures do).
+#     figures do). Before the curves, with NOISE0=1 (the default), flow's final checkpoint is
+#     also evaluated deterministically (`--noise-scale 0`, at 10 and at 1 step) on the
+#     cell's episodes: on the CPU that lifted flow-10 far above its sampled score
+#     (docs/results.md, "Sampling temperature").
 # Settings (environment): BUDGET (gpu-8k), SEEDS (42), CELLS (flow,random), JOBS (2),
 # CURVE (1), CURVE_K (the curves' Euler step counts, "10 1"; empty: no curves, only the
 # diagnostics, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
 # curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
-# pytest -k expression), LOG (runs/session). `$LOG/DONE` appears when all is finished.
+# pytest -k expression), NOISE0 (1), LOG (runs/session). `$LOG/DONE` appears when all is finished.
 set -u
 cd "$(dirname "$0")/.."
 BUDGET=${BUDGET:-gpu-8k} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=${JOBS:-2}
-CURVE=${CURVE:-1} CURVE_K=${CURVE_K-10 1} CURVE_STEPS=${CURVE_STEPS:-all}
+CURVE=${CURVE:-1} CURVE_K=${CURVE_K-10 1} CURVE_STEPS=${CURVE_STEPS:-all} NOISE0=${NOISE0:-1}
 GPU_TESTS=${GPU_TESTS:-1} LOG=${LOG:-runs/session}
 mkdir -p "$LOG"
 
@@ -60,12 +63,19 @@ GRID=$!
 if [ "$CURVE" = 1 ]; then
   first_seed=${SEEDS%%,*}
   run=runs/paper/$BUDGET-flow-s$first_seed
-  read -r final suites < <(python3 -c "import sys; sys.path.insert(0, 'benchmarks'); import paper_table as p; \
-print(p.BUDGETS['$BUDGET']['overrides']['train.steps'], p.budget_suites('$BUDGET'))")
+  read -r final suites episodes < <(python3 -c "import sys; sys.path.insert(0, 'benchmarks'); import paper_table as p; \
+b = p.BUDGETS['$BUDGET']; print(b['overrides']['train.steps'], p.budget_suites('$BUDGET'), b['episodes_per_task'])")
   until [ -d "$run/checkpoints/$final" ] || ! kill -0 $GRID 2>/dev/null; do sleep 5; done
   if [ -d "$run/checkpoints/$final" ]; then
     note "flow trained; its learning curves and chunk diagnostics start"
-    (for k in $CURVE_K; do
+    (if [ "$NOISE0" = 1 ]; then
+      for k in 10 1; do
+        python3 -m driftjax.evaluate --checkpoint "$run" --suite "$suites" --num-steps $k --noise-scale 0 \
+          --episodes-per-task "$episodes" --seed "$first_seed" --out "$LOG/eval-flow$k-noise0" \
+          > "$LOG/eval-flow$k-noise0.log" 2>&1 && note "flow-$k at noise 0 done" || note "flow-$k at noise 0 FAILED"
+      done
+    fi
+    for k in $CURVE_K; do
       python3 benchmarks/learning_curve.py --checkpoint "$run" --suite "$suites" --num-steps $k --episodes-per-task 10 \
         --steps "$CURVE_STEPS" \
         --seed "$first_seed" --out "$LOG/curve-flow$k" > "$LOG/curve-flow$k.log" 2>&1 \

@@ -1,0 +1,115 @@
+"""The 16,000-step CPU runs sampled at lower temperatures: counts per policy and noise scale.
+
+Every sampler starts from Gaussian noise; `python -m driftjax.evaluate --noise-scale S`
+multiplies it by S (docs/evaluate.md). At S = 1 the policies are the CPU study's own
+evaluations (`benchmarks/cpu_study.py --study spatial16k | goal16k`: their learning-curve
+files at step 16,000). At S = 0.5 and 0 they are the evaluator's reports on the same
+episodes (10 per task, evaluation seed 42), kept in ``docs/results/noise_scale/`` as
+``<suite>_<policy>_noise<S>_s<training seed>.json``, made with
+
+    python -m driftjax.evaluate --checkpoint RUN --suite SUITE --episodes-per-task 10 --seed 42 \\
+        --noise-scale S [--num-steps 10|1] --out DIR
+
+(session 22; the checkpoints are those the 16,000-step studies' files name). This script
+prints, per suite, every policy's success / moved / raised / other raised summed over the
+training seeds at each scale, and the z of success and moved against its own scale 1
+(two-proportion, episodes treated as independent, as in `cpu_study.py`). Nothing is
+recomputed: it only tabulates.
+
+    PYTHONPATH=. python benchmarks/noise_scale_study.py [--suite spatial|goal] [--dir D]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import cpu_study  # noqa: E402  (the study whose scale-1 counts these extend)
+
+DEFAULT_DIR = cpu_study.ROOT / "docs" / "results" / "noise_scale"
+SCALES = (1.0, 0.5, 0.0)
+# suite -> (the 16,000-step study of cpu_study, the policies evaluated at lower scales)
+SUITES = {
+    "spatial": ("spatial16k", ("flow-10", "flow-1", "meanflow-smooth", "drift-chunk", "drift-pdtd")),
+    "goal": ("goal16k", ("flow-10", "flow-1", "meanflow-smooth")),
+}
+EPISODES_PER_TASK, EVAL_SEED = 10, 42  # the CPU study's evaluation, which every report must repeat
+
+
+def report_name(suite: str, policy: str, scale: float, seed: int) -> str:
+    return f"{suite}_{policy}_noise{scale:g}_s{seed}.json"
+
+
+def report_counts(report: dict, *, suite: str, scale: float, source: str) -> dict[str, int]:
+    """The overall counts of one evaluator report, after checking it is the episodes and scale it is named for."""
+    found = (report.get("noise_scale"), report.get("episodes_per_task"), report.get("seed"),
+             [s["suite"] for s in report.get("suites", [])])
+    if found != (scale, EPISODES_PER_TASK, EVAL_SEED, [suite]):
+        raise ValueError(f"{source}: noise_scale, episodes_per_task, seed, suites = {found}; expected "
+                         f"{(scale, EPISODES_PER_TASK, EVAL_SEED, [suite])}")
+    overall = report["overall"]
+    return {"episodes": overall["episodes"], **{m: overall[m] for m in cpu_study.MILESTONES}}
+
+
+def read(suite: str, folder: pathlib.Path = DEFAULT_DIR, curve_folder: pathlib.Path | None = None):
+    """policy key -> scale -> seed -> counts. Scale 1 from the study's curve files, the rest from `folder`."""
+    study_name, keys = SUITES[suite]
+    default_curves, policies = cpu_study.STUDIES[study_name]
+    policies = [p for p in policies if p.key in keys]
+    at_one = cpu_study.read_study(curve_folder or default_curves, policies)
+    table = {}
+    for p in policies:
+        table[p.key] = {1.0: at_one[p.key]}
+        for scale in SCALES[1:]:
+            per_seed = {}
+            for seed in p.files:
+                path = folder / report_name(suite, p.key, scale, seed)
+                if path.is_file():
+                    per_seed[seed] = report_counts(json.loads(path.read_text()), suite=suite, scale=scale,
+                                                   source=str(path))
+            table[p.key][scale] = per_seed
+    return table, {p.key: p.label for p in policies}
+
+
+def markdown(table, labels) -> str:
+    head = " | ".join(f"noise {s:g}" for s in SCALES)
+    lines = [f"| policy | {head} | noise 0.5 vs 1 (z success, moved) | noise 0 vs 1 |",
+             "| --- |" + " --- |" * (len(SCALES) + 2)]
+    for key, by_scale in table.items():
+        seeds = set(by_scale[1.0])
+        cells, zs = [], []
+        for scale in SCALES:
+            shared = {s: c for s, c in by_scale[scale].items() if s in seeds}
+            cells.append(cpu_study._fmt(cpu_study.total(shared)) + f" ({len(shared)} seeds)" if shared else "—")
+        for scale in SCALES[1:]:
+            shared = sorted(seeds & set(by_scale[scale]))
+            if not shared:
+                zs.append("—")
+                continue
+            a = cpu_study.total({s: by_scale[scale][s] for s in shared})
+            b = cpu_study.total({s: by_scale[1.0][s] for s in shared})
+            zs.append(", ".join(f"{cpu_study.two_proportion_z(a[m], a['episodes'], b[m], b['episodes']):+.1f}"
+                                for m in ("successes", "moved")))
+        lines.append(f"| {labels[key]} | " + " | ".join(cells + zs) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--suite", choices=sorted(SUITES), action="append", help="default: every suite")
+    ap.add_argument("--dir", type=pathlib.Path, default=DEFAULT_DIR, help="the evaluator's reports")
+    args = ap.parse_args(argv)
+    if not args.dir.is_dir():
+        ap.error(f"no such folder: {args.dir}")
+    for suite in args.suite or sorted(SUITES):
+        table, labels = read(suite, args.dir)
+        print(f"\n{suite}, 16,000 steps, counts summed over training seeds (success / moved / raised / other raised)\n")
+        print(markdown(table, labels))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

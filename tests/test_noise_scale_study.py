@@ -1,0 +1,43 @@
+"""benchmarks/noise_scale_study.py: it tabulates the evaluator's reports beside the CPU study's curves."""
+
+import json
+
+import pytest
+
+from tests.benchmark_scripts import load_benchmark
+
+ns = load_benchmark("noise_scale_study")
+
+
+def _overall(successes, moved):
+    return {"successes": successes, "episodes": 100, "rate": successes / 100, "moved": moved, "raised": 1,
+            "other_raised": 0}
+
+
+def _report(scale, successes, moved, *, suite="goal", seed=42):
+    return {"noise_scale": scale, "episodes_per_task": 10, "seed": seed, "suites": [{"suite": suite}],
+            "overall": _overall(successes, moved)}
+
+
+def test_it_sums_seeds_per_scale_and_compares_with_scale_one(tmp_path):
+    curves, reports = tmp_path / "curves", tmp_path / "reports"
+    curves.mkdir(), reports.mkdir()
+    for seed, hits in ((42, 1), (43, 3)):
+        point = {"step": 16000, "overall": _overall(hits, 20)}
+        (curves / f"curve_flow10_s{seed}.json").write_text(json.dumps({"points": [point]}))
+        (reports / ns.report_name("goal", "flow-10", 0.0, seed)).write_text(json.dumps(_report(0.0, 10 * hits, 50)))
+    table, labels = ns.read("goal", reports, curves)
+    assert table["flow-10"][1.0][43]["successes"] == 3 and table["flow-10"][0.0][43]["successes"] == 30
+    assert table["flow-10"][0.5] == {} and table["flow-1"][0.0] == {}
+    text = ns.markdown(table, labels)
+    row = next(line for line in text.splitlines() if line.startswith("| pi0.5 flow, 10 steps"))
+    assert "4 / 40 / 2 / 0 (2 seeds)" in row and "40 / 100 / 2 / 0 (2 seeds)" in row
+    z_success = ns.cpu_study.two_proportion_z(40, 200, 4, 200)
+    assert f"{z_success:+.1f}" in row.split("|")[-2]
+
+
+def test_a_report_of_other_episodes_or_another_scale_is_refused():
+    ns.report_counts(_report(0.5, 1, 2), suite="goal", scale=0.5, source="r")
+    for bad in (_report(0.0, 1, 2), _report(0.5, 1, 2, seed=0), _report(0.5, 1, 2, suite="spatial")):
+        with pytest.raises(ValueError, match="expected"):
+            ns.report_counts(bad, suite="goal", scale=0.5, source="r")
