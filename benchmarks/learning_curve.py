@@ -67,8 +67,10 @@ def _same_policy_shape(first, other) -> str | None:
 
 def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes_per_task: int = 10,
                    replan_steps: int = 5, num_steps: int | None = None, seed: int = 0, use_ema: bool = True,
-                   backend: str | None = None) -> dict:
+                   backend: str | None = None, noise_scale: float = 1.0) -> dict:
     """Evaluates every requested checkpoint of ``run_dir`` on the same episodes.
+
+    ``noise_scale`` is the sampler's noise temperature (``driftjax.evaluate --noise-scale``).
 
     Returns ``{"run", "device", "backend", ..., "points": [{"step", "suites": {name: {"successes",
     "episodes", "rate", "ci95"}}, "overall": {...}, "seconds"}]}``.
@@ -85,7 +87,8 @@ def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes
     built = []
     for name in names:
         suite = make_suite(name, image_size=first.model_config.image_size)
-        rpolicy = evaluate.vla_policy(first, suite, replan_steps=replan_steps, num_steps=num_steps)
+        rpolicy = evaluate.vla_policy(first, suite, replan_steps=replan_steps, num_steps=num_steps,
+                                      noise_scale=noise_scale)
         chunk = evaluate.default_chunk_size(len(suite.tasks) * episodes_per_task, first.model_config)
         built.append((name, suite, rpolicy, chunk))
     compiled = [None] * len(built)
@@ -128,7 +131,7 @@ def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes
         "benchmark": "learning_curve", "run": str(run_dir), "device": jax.devices()[0].device_kind,
         # The steps actually integrated, so a reader of the file never has to guess what `None` meant.
         "backend": backend, "method": first.method, "num_steps": first.num_steps_or_default(num_steps),
-        "use_ema": use_ema, "seed": seed,
+        "use_ema": use_ema, "seed": seed, "noise_scale": noise_scale,
         "episodes_per_task": episodes_per_task, "replan_steps": replan_steps, "compile_s": round(compile_s, 1),
         "points": points,
     }
@@ -157,20 +160,26 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes-per-task", type=int, default=10)
     ap.add_argument("--replan-steps", type=int, default=5)
     ap.add_argument("--num-steps", type=int, default=None, help="flow integration steps (default: the method's)")
+    ap.add_argument("--noise-scale", type=float, default=1.0,
+                    help="the sampler's noise temperature (1: as trained, 0: deterministic)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-ema", action="store_true")
     ap.add_argument("--backend", choices=("mjx", "c"), default=None)
     args = ap.parse_args(argv)
+    if not args.noise_scale >= 0:
+        ap.error(f"--noise-scale must be >= 0, got {args.noise_scale}")
     out = output_dir(args.out, "learning_curve.json and .md")
     enable_compilation_cache()
     curve = learning_curve(args.checkpoint, steps=args.steps, suites=args.suite,
                            episodes_per_task=args.episodes_per_task, replan_steps=args.replan_steps,
-                           num_steps=args.num_steps, seed=args.seed, use_ema=not args.no_ema, backend=args.backend)
+                           num_steps=args.num_steps, seed=args.seed, use_ema=not args.no_ema, backend=args.backend,
+                           noise_scale=args.noise_scale)
     (out / "learning_curve.json").write_text(json.dumps(curve, indent=2))
     table = markdown(curve)
     (out / "learning_curve.md").write_text(
         f"# Learning curve of `{curve['run']}`\n\n{curve['method']}"
-        + f" (NFE = {curve['num_steps']})"
+        + f" (NFE = {curve['num_steps']}"
+        + ("" if curve["noise_scale"] == 1 else f", noise x{curve['noise_scale']:g}") + ")"
         + f", {curve['episodes_per_task']} episodes per task, "
         f"seed {curve['seed']}, {curve['device']} ({curve['backend']}); success and milestones in % of "
         f"episodes (docs/evaluate.md)\n\n{table}\n")

@@ -168,6 +168,16 @@ def test_learning_curve_evaluates_every_checkpoint_like_the_evaluator(tiny_run, 
         lc.checkpoint_steps(tiny_run, "100,150")
 
 
+def test_learning_curve_passes_its_noise_scale_to_the_policy(tiny_run, monkeypatch):
+    lc = load_benchmark("learning_curve")
+    scales, real = [], evaluate.vla_policy
+    monkeypatch.setattr(evaluate, "vla_policy", lambda *a, **k: scales.append(k["noise_scale"]) or real(*a, **k))
+    fake = {"successes": 0, "episodes": 10, "rate": 0.0, "ci95": [0.0, 0.3], **dict.fromkeys(evaluate.MILESTONES, 0)}
+    monkeypatch.setattr(evaluate, "evaluate_suite_c", lambda suite, rp, **k: fake)
+    curve = lc.learning_curve(tiny_run, steps="200", suites="spatial", episodes_per_task=1, noise_scale=0.0)
+    assert scales == [0.0] and curve["noise_scale"] == 0.0
+
+
 def test_learning_curve_rejects_a_bad_out_before_evaluating(tmp_path, monkeypatch):
     """A file-like or file-occupied ``--out`` fails at once, not after minutes of rollouts
     (it used to make a directory named ``curve.json``, or fail only when writing)."""
