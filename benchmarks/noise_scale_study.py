@@ -33,7 +33,8 @@ DEFAULT_DIR = cpu_study.ROOT / "docs" / "results" / "noise_scale"
 SCALES = (1.0, 0.5, 0.0)
 # suite -> (the 16,000-step study of cpu_study, the policies evaluated at lower scales)
 SUITES = {
-    "spatial": ("spatial16k", ("flow-10", "flow-1", "meanflow-smooth", "drift-chunk", "drift-pdtd")),
+    "spatial": ("spatial16k", ("flow-10", "flow-1", "meanflow-smooth", "snapflow", "drift-pdtd", "drift-chunk",
+                               "drift-step")),
     "goal": ("goal16k", ("flow-10", "flow-1", "meanflow-smooth")),
 }
 EPISODES_PER_TASK, EVAL_SEED = 10, 42  # the CPU study's evaluation, which every report must repeat
