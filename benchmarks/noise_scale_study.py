@@ -3,7 +3,8 @@
 Every sampler starts from Gaussian noise; `python -m driftjax.evaluate --noise-scale S`
 multiplies it by S (docs/evaluate.md). At S = 1 the policies are the CPU study's own
 evaluations (`benchmarks/cpu_study.py --study spatial16k | goal16k`: their learning-curve
-files at step 16,000). At S = 0.5 and 0 they are the evaluator's reports on the same
+files at step 16,000, and at step 4000 for the post-training rows, which start from the
+16,000-step flow runs). At S = 0.5 and 0 they are the evaluator's reports on the same
 episodes (10 per task, evaluation seed 42), kept in ``docs/results/noise_scale/`` as
 ``<suite>_<policy>_noise<S>_s<training seed>.json``, made with
 
@@ -34,7 +35,7 @@ SCALES = (1.0, 0.5, 0.0)
 # suite -> (the 16,000-step study of cpu_study, the policies evaluated at lower scales)
 SUITES = {
     "spatial": ("spatial16k", ("flow-10", "flow-1", "meanflow-smooth", "snapflow", "drift-pdtd", "drift-chunk",
-                               "drift-step")),
+                               "drift-step", "post-fresh", "warm-start", "expert-only")),
     "goal": ("goal16k", ("flow-10", "flow-1", "meanflow-smooth")),
 }
 EPISODES_PER_TASK, EVAL_SEED = 10, 42  # the CPU study's evaluation, which every report must repeat
