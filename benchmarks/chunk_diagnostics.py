@@ -60,6 +60,12 @@ import numpy as np
 CHANNELS = ("dx", "dy", "dz", "dax", "day", "daz", "grip")
 
 
+def _valid_mean(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(B, H, D) -> (D,) float64: the mean over the valid steps (``valid`` (B, H) bool); padded entries may hold NaN."""
+    w = valid[..., None]
+    return np.where(w, x, 0.0).astype(np.float64).sum(axis=(0, 1)) / np.maximum(w.sum(axis=(0, 1)), 1.0)
+
+
 def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndarray, dims: int,
                      rng: np.random.Generator) -> dict[str, list[float]]:
     """Per-channel statistics of generated (B, G, H, D) against demo (B, H, D) chunks.
@@ -72,11 +78,7 @@ def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndar
     # Padded steps may hold anything (even NaN): zero them before any arithmetic.
     gen = np.where(valid[:, None, :, None], generated[..., :dims], 0.0)
     dem = np.where(valid[:, :, None], demo[..., :dims], 0.0)
-    w = valid[..., None].astype(np.float64)  # (B, H, 1)
-    denom = np.maximum(w.sum(axis=(0, 1)), 1.0)  # (1,) broadcast over channels
-
-    def masked_mean(x):  # (B, H, D) -> (D,)
-        return (x * w).sum(axis=(0, 1)) / denom
+    masked_mean = lambda x: _valid_mean(x, valid)  # noqa: E731
 
     batch_mean = masked_mean(dem)
     unconditional = masked_mean(np.abs(dem - batch_mean))
@@ -122,13 +124,7 @@ def instruction_swap_statistics(generated: np.ndarray, swapped: np.ndarray, demo
         instruction (same noise); demo: (B, H, D); step_mask: (B, H) valid steps, of the
         conditions that were swapped only; unconditional: (dims,), as `chunk_statistics`.
     """
-    valid = step_mask.astype(bool)
-    w = valid[..., None].astype(np.float64)
-    denom = np.maximum(w.sum(axis=(0, 1)), 1.0)
-
-    def masked_mean(x):  # (B, H, D) -> (D,); padded steps may hold NaN
-        return (np.where(valid[..., None], x, 0.0) * w).sum(axis=(0, 1)) / denom
-
+    masked_mean = lambda x: _valid_mean(x, step_mask.astype(bool))  # noqa: E731
     true_mean, swapped_mean = generated[..., :dims].mean(axis=1), swapped[..., :dims].mean(axis=1)
     effect = masked_mean(np.abs(swapped_mean - true_mean)) / np.maximum(np.asarray(unconditional), 1e-12)
     return {
