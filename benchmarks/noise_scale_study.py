@@ -1,23 +1,24 @@
 """The 16,000-step CPU runs sampled at lower temperatures: counts per policy and noise scale.
 
 Every sampler starts from Gaussian noise; `python -m driftjax.evaluate --noise-scale S`
-multiplies it by S (docs/evaluate.md). At S = 1 the policies are the CPU study's own
-evaluations (`benchmarks/cpu_study.py --study spatial16k | goal16k`: their learning-curve
-files at step 16,000, and at step 4000 for the post-training rows, which start from the
-16,000-step flow runs). At S = 0.5 and 0 they are the evaluator's reports on the same
-episodes (10 per task, evaluation seed 42), kept in ``docs/results/noise_scale/`` as
+multiplies it by S (docs/evaluate.md). At S = 1 the spatial and goal policies are the CPU
+study's own evaluations (`benchmarks/cpu_study.py --study spatial16k | goal16k`: their
+learning-curve files at step 16,000, and at step 4000 for the post-training rows, which
+start from the 16,000-step flow runs). Everything else is the evaluator's reports on the
+same episodes (10 per task, evaluation seed 42), kept in ``docs/results/noise_scale/`` as
 ``<suite>_<policy>_noise<S>_s<training seed>.json``, made with
 
     python -m driftjax.evaluate --checkpoint RUN --suite SUITE --episodes-per-task 10 --seed 42 \\
-        --noise-scale S [--num-steps 10|1] --out DIR
+        --noise-scale S [--num-steps K] --out DIR
 
-(session 22; the checkpoints are those the 16,000-step studies' files name). This script
-prints, per suite, every policy's success / moved / raised / other raised summed over the
-training seeds at each scale, and the z of success and moved against its own scale 1
-(two-proportion, episodes treated as independent, as in `cpu_study.py`). Nothing is
-recomputed: it only tabulates.
+(sessions 22 and 23; the checkpoints are those the 16,000-step studies' files name, and on
+object the flow runs of session 23, evaluated at every scale). `flow-K` rows are the flow
+run sampled at K Euler steps. This script prints, per suite, every policy's success / moved
+/ raised / other raised summed over the training seeds at each scale, and the z of success
+and moved against its own scale 1 (two-proportion, episodes treated as independent, as in
+`cpu_study.py`). Nothing is recomputed: it only tabulates.
 
-    PYTHONPATH=. python benchmarks/noise_scale_study.py [--suite spatial|goal] [--dir D]
+    PYTHONPATH=. python benchmarks/noise_scale_study.py [--suite spatial|object|goal] [--dir D]
 """
 
 from __future__ import annotations
@@ -32,10 +33,15 @@ import cpu_study  # noqa: E402  (the study whose scale-1 counts these extend)
 
 DEFAULT_DIR = cpu_study.ROOT / "docs" / "results" / "noise_scale"
 SCALES = (1.0, 0.5, 0.0)
-# suite -> (the 16,000-step study of cpu_study, the policies evaluated at lower scales)
+SEEDS = (42, 43, 44)  # the training seeds of every 16,000-step run
+# suite -> (the 16,000-step study of cpu_study that holds its scale-1 counts, or None where
+# there is none and the reports hold scale 1 too; the policies tabulated, in order). flow-K
+# is the flow run sampled at K Euler steps: 10 and 1 are the studies' own rows, 5, 3 and 2
+# (session 23) ask how the sampled and the deterministic policy move between them.
 SUITES = {
-    "spatial": ("spatial16k", ("flow-10", "flow-1", "meanflow-smooth", "snapflow", "drift-pdtd", "drift-chunk",
-                               "drift-step", "post-fresh", "warm-start", "expert-only")),
+    "spatial": ("spatial16k", ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1", "meanflow-smooth", "snapflow",
+                               "drift-pdtd", "drift-chunk", "drift-step", "post-fresh", "warm-start", "expert-only")),
+    "object": (None, ("flow-10", "flow-1")),
     "goal": ("goal16k", ("flow-10", "flow-1", "meanflow-smooth")),
 }
 EPISODES_PER_TASK, EVAL_SEED = 10, 42  # the CPU study's evaluation, which every report must repeat
@@ -45,35 +51,60 @@ def report_name(suite: str, policy: str, scale: float, seed: int) -> str:
     return f"{suite}_{policy}_noise{scale:g}_s{seed}.json"
 
 
-def report_counts(report: dict, *, suite: str, scale: float, source: str) -> dict[str, int]:
-    """The overall counts of one evaluator report, after checking it is the episodes and scale it is named for."""
+def flow_steps(policy: str) -> int | None:
+    """K of a `flow-K` key (the flow run sampled at K Euler steps); None for other policies."""
+    head, _, k = policy.partition("-")
+    return int(k) if head == "flow" and k.isdigit() else None
+
+
+def label(policy: str) -> str:
+    known = {p.key: p.label for p in cpu_study.POLICIES}
+    if policy in known:
+        return known[policy]
+    return f"pi0.5 flow, {flow_steps(policy)} steps"
+
+
+def report_counts(report: dict, *, suite: str, scale: float, source: str, policy: str | None = None) -> dict[str, int]:
+    """The overall counts of one evaluator report, after checking it is the episodes, scale
+    and (for a `flow-K` policy) the number of sampling steps it is named for."""
     found = (report.get("noise_scale"), report.get("episodes_per_task"), report.get("seed"),
              [s["suite"] for s in report.get("suites", [])])
     if found != (scale, EPISODES_PER_TASK, EVAL_SEED, [suite]):
         raise ValueError(f"{source}: noise_scale, episodes_per_task, seed, suites = {found}; expected "
                          f"{(scale, EPISODES_PER_TASK, EVAL_SEED, [suite])}")
+    k = flow_steps(policy or "")
+    # the policy's name carries its steps in every report; `num_steps` only since session 23
+    if k is not None and not str(report.get("policy", "")).startswith(f"flow ({k} steps"):
+        raise ValueError(f"{source}: policy {report.get('policy')!r} is not flow at {k} steps")
     overall = report["overall"]
     return {"episodes": overall["episodes"], **{m: overall[m] for m in cpu_study.MILESTONES}}
 
 
 def read(suite: str, folder: pathlib.Path = DEFAULT_DIR, curve_folder: pathlib.Path | None = None):
-    """policy key -> scale -> seed -> counts. Scale 1 from the study's curve files, the rest from `folder`."""
+    """policy key -> scale -> seed -> counts, and policy key -> label. Scale 1 comes from
+    the study's curve files where the study holds the policy, everything else from `folder`."""
     study_name, keys = SUITES[suite]
-    default_curves, policies = cpu_study.STUDIES[study_name]
-    policies = [p for p in policies if p.key in keys]
-    at_one = cpu_study.read_study(curve_folder or default_curves, policies)
+    at_one, seeds = {}, {key: SEEDS for key in keys}
+    if study_name is not None:
+        default_curves, policies = cpu_study.STUDIES[study_name]
+        policies = [p for p in policies if p.key in keys]
+        at_one = cpu_study.read_study(curve_folder or default_curves, policies)
+        seeds.update({p.key: tuple(p.files) for p in policies})
     table = {}
-    for p in policies:
-        table[p.key] = {1.0: at_one[p.key]}
-        for scale in SCALES[1:]:
+    for key in keys:
+        table[key] = {}
+        for scale in SCALES:
+            if scale == 1.0 and key in at_one:
+                table[key][scale] = at_one[key]
+                continue
             per_seed = {}
-            for seed in p.files:
-                path = folder / report_name(suite, p.key, scale, seed)
+            for seed in seeds[key]:
+                path = folder / report_name(suite, key, scale, seed)
                 if path.is_file():
                     per_seed[seed] = report_counts(json.loads(path.read_text()), suite=suite, scale=scale,
-                                                   source=str(path))
-            table[p.key][scale] = per_seed
-    return table, {p.key: p.label for p in policies}
+                                                   source=str(path), policy=key)
+            table[key][scale] = per_seed
+    return table, {key: label(key) for key in keys}
 
 
 def markdown(table, labels) -> str:

@@ -467,6 +467,10 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         from driftjax.runtime import load_policy  # noqa: PLC0415
 
         policy = load_policy(run_dir, use_ema=use_ema)
+    # the sampler's integration steps (NFE), as the report and its file name give them
+    steps = policy.num_steps_or_default(num_steps) if policy else None
+    if num_steps is not None and steps is not None and steps != num_steps:
+        print(f"--num-steps {num_steps} ignored: {policy.method} heads generate in one pass", flush=True)
     if policy is not None:
         image_size = policy.model_config.image_size
     else:
@@ -516,6 +520,7 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         "step": policy.step if policy else None,
         "policy": results[0]["policy"],
         "device": jax.devices()[0].device_kind,
+        "num_steps": steps,
         "seed": seed, "replan_steps": replan_steps, "noise_scale": noise_scale, "backend": backend, "episodes_per_task": episodes_per_task,
         "suites": results, "overall": {"successes": s, "episodes": n, "rate": s / n, "ci95": list(wilson_interval(s, n)),
                                        **{k: sum(r[k] for r in results) for k in MILESTONES}},
@@ -524,7 +529,7 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
     report["episodes_per_s"] = n / max(report["seconds"], 1e-9)
     table = format_table(results)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tag = f"seed{seed}" + (f"_nfe{num_steps}" if num_steps else "") + ("" if noise_scale == 1 else f"_noise{noise_scale:g}")
+    tag = f"seed{seed}" + (f"_nfe{num_steps if steps is None else steps}" if num_steps else "") + ("" if noise_scale == 1 else f"_noise{noise_scale:g}")
     (out_dir / f"results_{tag}.json").write_text(json.dumps(report, indent=2))
     (out_dir / f"results_{tag}.md").write_text(
         f"# Evaluation of {report['policy']}\n\ncheckpoint `{run_dir}` step {report['step']}, "

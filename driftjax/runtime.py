@@ -20,6 +20,8 @@ from driftjax import inputs, models
 from driftjax.data import NormStats, unnormalize
 from driftjax.data.transforms import prepare_observation
 
+ONE_PASS_METHODS = ("drift",)  # heads that generate in one pass: integration steps mean nothing
+
 
 @dataclasses.dataclass
 class LoadedPolicy:
@@ -50,7 +52,10 @@ class LoadedPolicy:
         return 1 if self.method in ("drift", "meanflow", "snapflow") else int(self.config["eval"]["num_steps"])
 
     def num_steps_or_default(self, num_steps: int | None) -> int:
-        """The integration steps a caller asked for, or the method's default where it asked for none."""
+        """The integration steps the sampler takes: the ones a caller asked for, the method's
+        default where it asked for none, and always 1 for a drifting head (one pass)."""
+        if self.method in ONE_PASS_METHODS:
+            return 1
         return self.default_num_steps() if num_steps is None else int(num_steps)
 
     def sample_normalized(self, obs: models.Observation, key: jax.Array, *, num_steps: int | None = None) -> jax.Array:

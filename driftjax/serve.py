@@ -50,7 +50,6 @@ PROMPT_KEY = "prompt"
 MAX_IMAGE_SIDE = 4096  # pixels; larger frames are refused rather than resized
 MAX_MESSAGE_BYTES = 64 * 2**20  # websocket frames above this close the connection (code 1009)
 MAX_ERROR_CHARS = 2000  # error strings echo client data (shapes, values): keep them short
-ONE_PASS_METHODS = ("drift",)  # heads for which integration steps mean nothing
 
 
 class BadRequest(ValueError):
@@ -248,12 +247,11 @@ class PolicyServer:
 
         if num_steps is not None and num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-        if num_steps is not None and policy.method in ONE_PASS_METHODS:
+        self.num_steps = policy.num_steps_or_default(num_steps)
+        if num_steps is not None and num_steps != self.num_steps:
             logger.warning("--num-steps %d ignored: %s heads generate in one pass", num_steps, policy.method)
-            num_steps = None
         self.policy = policy
         self.cameras = tuple(cameras)
-        self.num_steps = policy.num_steps_or_default(num_steps)
         self.default_prompt = default_prompt
         self._jax = jax
         self._base_key = jax.random.key(seed)

@@ -162,6 +162,7 @@ def test_learning_curve_evaluates_every_checkpoint_like_the_evaluator(tiny_run, 
                                        episodes_per_task=1, seed=3, out_dir=tmp_path / str(point["step"]))
         for key in ("successes", *evaluate.MILESTONES):
             assert point["suites"]["spatial"][key] == report["suites"][0][key], key
+        assert report["num_steps"] == curve["num_steps"]
         assert point["overall"]["episodes"] == 10
     assert "| 100 |" in lc.markdown(curve) and "| 200 |" in lc.markdown(curve)
     with pytest.raises(SystemExit, match=r"no checkpoint at steps \[150\]; it has \[100, 200\]"):
@@ -191,12 +192,37 @@ def test_learning_curve_rejects_a_bad_out_before_evaluating(tmp_path, monkeypatc
         lc.main(["--checkpoint", "run", "--out", str(tmp_path / "taken")])
 
 
+def test_the_report_records_the_samplers_steps(tiny_run, tmp_path, monkeypatch, capsys):
+    """A report says at how many integration steps (NFE) it sampled, and its file name too;
+    a drifting head, which generates in one pass, is reported at 1 whatever was asked."""
+    import dataclasses
+    import json
+
+    from driftjax.runtime import load_policy
+
+    fake = {"suite": "spatial", "successes": 0, "episodes": 10, "rate": 0.0, "ci95": [0.0, 0.3], "tasks": [],
+            "seconds": 1.0, "episodes_per_s": 10.0, **dict.fromkeys(evaluate.MILESTONES, 0)}
+    monkeypatch.setattr(evaluate, "evaluate_suite_c", lambda suite, rp, **k: dict(fake))
+    drift = load_policy(tiny_run)
+    assert drift.method == "drift"
+    as_flow = dataclasses.replace(drift, method="flow")  # never rolled out: only its name and steps are read
+    for policy, asked, taken in ((as_flow, 3, 3), (as_flow, None, 10), (drift, 3, 1)):
+        out = tmp_path / f"{policy.method}{asked}"
+        report = evaluate.evaluate_run(tiny_run, policy=policy, suites="spatial", episodes_per_task=1, num_steps=asked,
+                                       backend="c", out_dir=out)
+        assert report["num_steps"] == taken and f"({taken} steps" in report["policy"], report["policy"]
+        name = "results_seed0" + (f"_nfe{taken}" if asked else "") + ".json"
+        assert json.loads((out / name).read_text())["num_steps"] == taken
+    assert "--num-steps 3 ignored: drift heads generate in one pass" in capsys.readouterr().out
+
+
 def test_random_actions_score_near_zero_through_the_evaluator(tmp_path):
     """The floor a trained policy must beat: uniform random actions rarely meet a goal (and
     a predicate that is always true would show up here)."""
     report = evaluate.evaluate_run(None, suites="spatial", episodes_per_task=2, random_actions=True, backend="c",
                                    out_dir=tmp_path)
     assert report["policy"] == "random actions" and report["overall"]["episodes"] == 20
+    assert report["num_steps"] is None  # nothing is sampled
     assert report["overall"]["rate"] <= 0.1, report["suites"][0]["tasks"]
     assert report["overall"]["raised"] <= 2, report["suites"][0]["tasks"]  # random actions grasp nothing
     with pytest.raises(ValueError, match="exclusive"):

@@ -14,9 +14,9 @@ def _overall(successes, moved):
             "other_raised": 0}
 
 
-def _report(scale, successes, moved, *, suite="goal", seed=42):
+def _report(scale, successes, moved, *, suite="goal", seed=42, policy="flow (10 steps)"):
     return {"noise_scale": scale, "episodes_per_task": 10, "seed": seed, "suites": [{"suite": suite}],
-            "overall": _overall(successes, moved)}
+            "policy": policy, "overall": _overall(successes, moved)}
 
 
 def test_it_sums_seeds_per_scale_and_compares_with_scale_one(tmp_path):
@@ -41,3 +41,26 @@ def test_a_report_of_other_episodes_or_another_scale_is_refused():
     for bad in (_report(0.0, 1, 2), _report(0.5, 1, 2, seed=0), _report(0.5, 1, 2, suite="spatial")):
         with pytest.raises(ValueError, match="expected"):
             ns.report_counts(bad, suite="goal", scale=0.5, source="r")
+
+
+def test_a_suite_without_a_study_reads_every_scale_from_the_reports(tmp_path):
+    """object has no 16,000-step curve files: its scale-1 counts are reports too."""
+    for scale, hits in ((1.0, 2), (0.0, 7)):
+        for seed in (42, 43):
+            report = _report(scale, hits, 30, suite="object", policy="flow (1 steps)")
+            (tmp_path / ns.report_name("object", "flow-1", scale, seed)).write_text(json.dumps(report))
+    table, labels = ns.read("object", tmp_path)
+    assert table["flow-1"][1.0][43]["successes"] == 2 and table["flow-1"][0.0][42]["successes"] == 7
+    assert table["flow-10"] == {1.0: {}, 0.5: {}, 0.0: {}}
+    row = next(line for line in ns.markdown(table, labels).splitlines() if line.startswith("| pi0.5 flow, 1 step |"))
+    assert "4 / 60 / 2 / 0 (2 seeds)" in row and "14 / 60 / 2 / 0 (2 seeds)" in row
+
+
+def test_a_flow_report_at_other_steps_is_refused():
+    assert ns.flow_steps("flow-5") == 5 and ns.flow_steps("flow-1") == 1 and ns.flow_steps("drift-pdtd") is None
+    assert ns.label("flow-3") == "pi0.5 flow, 3 steps" and ns.label("flow-1") == "pi0.5 flow, 1 step"
+    ns.report_counts(_report(0.0, 1, 2, policy="flow (5 steps, noise x0)"), suite="goal", scale=0.0, source="r",
+                     policy="flow-5")
+    with pytest.raises(ValueError, match="not flow at 5 steps"):
+        ns.report_counts(_report(0.0, 1, 2, policy="flow (10 steps, noise x0)"), suite="goal", scale=0.0,
+                         source="r", policy="flow-5")

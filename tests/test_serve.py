@@ -160,6 +160,15 @@ class _FakePolicy:
         return np.full((4, 7), value, np.float32)
 
 
+def test_a_drifting_policy_is_served_at_one_step_whatever_was_asked(caplog):
+    policy = _FakePolicy()
+    policy.method = "drift"
+    with caplog.at_level("WARNING", logger="driftjax.serve"):
+        server = PolicyServer(policy, ["image"], num_steps=3)
+    assert server.metadata()["num_steps"] == 1
+    assert "--num-steps 3 ignored: drift heads generate in one pass" in caplog.text
+
+
 def test_policy_server_replies_and_survives_internal_errors():
     policy = _FakePolicy()
     server = PolicyServer(policy, ["image", "wrist_image"], num_steps=3, seed=0, default_prompt="default")
