@@ -42,7 +42,7 @@ SUITES = {
     "spatial": ("spatial16k", ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1", "meanflow-smooth", "snapflow",
                                "drift-pdtd", "drift-chunk", "drift-step", "post-fresh", "warm-start", "expert-only")),
     "object": (None, ("flow-10", "flow-1")),
-    "goal": ("goal16k", ("flow-10", "flow-1", "meanflow-smooth")),
+    "goal": ("goal16k", ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1", "meanflow-smooth")),
 }
 EPISODES_PER_TASK, EVAL_SEED = 10, 42  # the CPU study's evaluation, which every report must repeat
 
