@@ -41,7 +41,7 @@ SEEDS = (42, 43, 44)  # the training seeds of every 16,000-step run
 SUITES = {
     "spatial": ("spatial16k", ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1", "meanflow-smooth", "snapflow",
                                "drift-pdtd", "drift-chunk", "drift-step", "post-fresh", "warm-start", "expert-only")),
-    "object": (None, ("flow-10", "flow-1")),
+    "object": (None, ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1")),
     "goal": ("goal16k", ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1", "meanflow-smooth")),
 }
 EPISODES_PER_TASK, EVAL_SEED = 10, 42  # the CPU study's evaluation, which every report must repeat
