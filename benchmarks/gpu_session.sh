@@ -16,9 +16,9 @@
 #     flow is trained, beside the other cells' evaluations (every cell of the session keeps
 #     those checkpoints then: ~0.9 GB each at `small`; none of them comes back, their
 #     figures do). Before the curves, with NOISE0=1 (the default), flow's final checkpoint is
-#     also evaluated deterministically (`--noise-scale 0`, at 10 and at 1 step) on the
+#     also evaluated deterministically (`--noise-scale 0`, at 10, 5 and 1 steps) on the
 #     cell's episodes: on the CPU that lifted flow-10 far above its sampled score
-#     (docs/results.md, "Sampling temperature").
+#     (docs/results.md, "Sampling temperature and steps").
 # Settings (environment): BUDGET (gpu-8k), SEEDS (42), CELLS (flow,random), JOBS (2),
 # CURVE (1), CURVE_K (the curves' Euler step counts, "10 1"; empty: no curves, only the
 # diagnostics, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
@@ -69,7 +69,7 @@ b = p.BUDGETS['$BUDGET']; print(b['overrides']['train.steps'], p.budget_suites('
   if [ -d "$run/checkpoints/$final" ]; then
     note "flow trained; its deterministic evaluation, learning curves and chunk diagnostics start"
     (if [ "$NOISE0" = 1 ]; then
-      for k in 10 1; do
+      for k in 10 5 1; do
         python3 -m driftjax.evaluate --checkpoint "$run" --suite "$suites" --num-steps $k --noise-scale 0 \
           --episodes-per-task "$episodes" --seed "$first_seed" --out "$LOG/eval-flow$k-noise0" \
           > "$LOG/eval-flow$k-noise0.log" 2>&1 && note "flow-$k at noise 0 done" || note "flow-$k at noise 0 FAILED"
