@@ -529,7 +529,8 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
     report["episodes_per_s"] = n / max(report["seconds"], 1e-9)
     table = format_table(results)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tag = f"seed{seed}" + (f"_nfe{num_steps if steps is None else steps}" if num_steps else "") + ("" if noise_scale == 1 else f"_noise{noise_scale:g}")
+    nfe = f"_nfe{num_steps if steps is None else steps}" if num_steps else ""
+    tag = f"seed{seed}{nfe}" + ("" if noise_scale == 1 else f"_noise{noise_scale:g}")
     (out_dir / f"results_{tag}.json").write_text(json.dumps(report, indent=2))
     (out_dir / f"results_{tag}.md").write_text(
         f"# Evaluation of {report['policy']}\n\ncheckpoint `{run_dir}` step {report['step']}, "
