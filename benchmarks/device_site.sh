@@ -1,0 +1,53 @@
+#!/bin/bash
+# Pack the Python packages the GPU machine lacks into .whl/site.tar.xz, small enough to carry.
+#
+# The device tool carries at most 64 MiB of working tree. Since pyarrow 26 (a 53 MiB wheel)
+# the wheels that `../shared/tools/device-wheels` gathers come to about 142 MiB, so they no
+# longer travel as wheels. This installs them here for Python 3.12, drops what no driftjax
+# code path on the GPU machine imports (pyarrow's Flight, S3 and C++ headers and tests,
+# MuJoCo's Studio web viewer and MJX's test models, the Google Cloud clients that only
+# `gs://` paths would use, PyOpenGL for on-screen rendering) and packs the rest with xz:
+# about 55 MiB. Then, at the start of each device command:
+#
+#   mkdir -p /tmp/site && tar xJf .whl/site.tar.xz -C /tmp/site \
+#     && export PYTHONPATH=$PWD:/tmp/site || exit
+#
+# usage (from the project root): bash benchmarks/device_site.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+py312() {
+  if python3.12 --version >/dev/null 2>&1; then python3.12 "$@"; return; fi
+  PYENV_VERSION=$(pyenv versions --bare | grep '^3\.12' | head -1) python3.12 "$@"
+}
+# device-wheels refuses a bundle over its limit only after downloading it, so lift the limit.
+LIMIT_MIB=100000 ../shared/tools/device-wheels
+site=$(mktemp -d); trap 'rm -rf "$site"' EXIT
+py312 -m pip install -q --disable-pip-version-check --no-index --no-deps --no-compile \
+  --target "$site" .whl/*.whl
+(
+  cd "$site"
+  rm -rf pyarrow/tests pyarrow/include pyarrow/src pyarrow/*.pyx pyarrow/*.pxd pyarrow/*.pxi \
+    pyarrow/libarrow_flight.so* pyarrow/_flight* pyarrow/libarrow_python_flight* \
+    pyarrow/libarrow_s3.so* pyarrow/_s3fs* pyarrow/_pyarrow_cpp_tests* \
+    mujoco/experimental mujoco/mjx/test_data OpenGL PyOpenGL* \
+    cryptography* aiohttp* grpc* grpcio* gcsfs* google_* googleapis*
+  # Keep google/protobuf (tensorboardX writes protobuf events); drop the cloud clients.
+  find google -mindepth 1 -maxdepth 1 ! -name protobuf -exec rm -rf {} +
+  # pip copies a library's symlinks as files: keep the names the extensions link against.
+  for lib in pyarrow/libarrow_python*.so pyarrow/libarrow_python*.so.*.*.*; do
+    [ -e "$lib" ] && rm -f "$lib"
+  done
+  find . -name __pycache__ -prune -exec rm -rf {} +
+)
+# Fail here, not on the GPU machine, if the pruning broke an import the project needs.
+py312 - "$site" <<'PY'
+import importlib.util, sys
+sys.path.insert(0, sys.argv[1])
+import pyarrow.parquet  # noqa: F401  (LeRobot datasets; the only check that needs no numpy)
+missing = [m for m in ("flax", "optax", "orbax.checkpoint", "mujoco", "ml_collections",
+                       "tensorboardX", "google.protobuf") if importlib.util.find_spec(m) is None]
+sys.exit(f"device_site: missing {missing}" if missing else 0)
+PY
+rm -rf .whl && mkdir .whl
+tar cf - -C "$site" . | xz -T2 -9 > .whl/site.tar.xz
+echo "device_site: .whl/site.tar.xz, $(du -m .whl/site.tar.xz | cut -f1) MiB"
