@@ -11,14 +11,14 @@ same episodes (10 per task, evaluation seed 42), kept in ``docs/results/noise_sc
     python -m driftjax.evaluate --checkpoint RUN --suite SUITE --episodes-per-task 10 --seed 42 \\
         --noise-scale S [--num-steps K] --out DIR
 
-(sessions 22 and 23; the checkpoints are those the 16,000-step studies' files name, and on
-object the flow runs of session 23, evaluated at every scale). `flow-K` rows are the flow
+(sessions 22 to 24; the checkpoints are those the 16,000-step studies' files name, and on
+object and long the flow runs of sessions 23 and 24, evaluated at every scale). `flow-K` rows are the flow
 run sampled at K Euler steps. This script prints, per suite, every policy's success / moved
 / raised / other raised summed over the training seeds at each scale, and the z of success
 and moved against its own scale 1 (two-proportion, episodes treated as independent, as in
 `cpu_study.py`). Nothing is recomputed: it only tabulates.
 
-    PYTHONPATH=. python benchmarks/noise_scale_study.py [--suite spatial|object|goal] [--dir D]
+    PYTHONPATH=. python benchmarks/noise_scale_study.py [--suite spatial|object|goal|long] [--dir D]
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ SUITES = {
     "spatial": ("spatial16k", ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1", "meanflow-smooth", "snapflow",
                                "drift-pdtd", "drift-chunk", "drift-step", "post-fresh", "warm-start", "expert-only")),
     "object": (None, ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1")),
+    "long": (None, ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1")),
     "goal": ("goal16k", ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1", "meanflow-smooth")),
 }
 EPISODES_PER_TASK, EVAL_SEED = 10, 42  # the CPU study's evaluation, which every report must repeat

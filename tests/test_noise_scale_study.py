@@ -43,13 +43,14 @@ def test_a_report_of_other_episodes_or_another_scale_is_refused():
             ns.report_counts(bad, suite="goal", scale=0.5, source="r")
 
 
-def test_a_suite_without_a_study_reads_every_scale_from_the_reports(tmp_path):
-    """object has no 16,000-step curve files: its scale-1 counts are reports too."""
+@pytest.mark.parametrize("suite", ["object", "long"])
+def test_a_suite_without_a_study_reads_every_scale_from_the_reports(tmp_path, suite):
+    """object and long have no 16,000-step curve files: their scale-1 counts are reports too."""
     for scale, hits in ((1.0, 2), (0.0, 7)):
         for seed in (42, 43):
-            report = _report(scale, hits, 30, suite="object", policy="flow (1 steps)")
-            (tmp_path / ns.report_name("object", "flow-1", scale, seed)).write_text(json.dumps(report))
-    table, labels = ns.read("object", tmp_path)
+            report = _report(scale, hits, 30, suite=suite, policy="flow (1 steps)")
+            (tmp_path / ns.report_name(suite, "flow-1", scale, seed)).write_text(json.dumps(report))
+    table, labels = ns.read(suite, tmp_path)
     assert table["flow-1"][1.0][43]["successes"] == 2 and table["flow-1"][0.0][42]["successes"] == 7
     assert table["flow-10"] == {1.0: {}, 0.5: {}, 0.0: {}}
     row = next(line for line in ns.markdown(table, labels).splitlines() if line.startswith("| pi0.5 flow, 1 step |"))
