@@ -11,12 +11,12 @@ same episodes (10 per task, evaluation seed 42), kept in ``docs/results/noise_sc
     python -m driftjax.evaluate --checkpoint RUN --suite SUITE --episodes-per-task 10 --seed 42 \\
         --noise-scale S [--num-steps K] --out DIR
 
-(sessions 22 to 24; the checkpoints are those the 16,000-step studies' files name, and on
-object and long the flow runs of sessions 23 and 24, evaluated at every scale). `flow-K` rows are the flow
-run sampled at K Euler steps. This script prints, per suite, every policy's success / moved
-/ raised / other raised summed over the training seeds at each scale, and the z of success
-and moved against its own scale 1 (two-proportion, episodes treated as independent, as in
-`cpu_study.py`). Nothing is recomputed: it only tabulates.
+(sessions 22 to 25; the checkpoints are those the 16,000-step studies' files name, and on
+object and long the flow runs of sessions 23 and 25, evaluated at every scale). `flow-K` rows
+are the flow run sampled at K Euler steps. This script prints, per suite, every policy's
+success / moved / raised / other raised summed over the training seeds at each scale, and the z
+of success and moved against its own scale 1 (two-proportion, episodes treated as independent,
+as in `cpu_study.py`). Nothing is recomputed: it only tabulates.
 
     PYTHONPATH=. python benchmarks/noise_scale_study.py [--suite spatial|object|goal|long] [--dir D]
 """
