@@ -20,7 +20,8 @@ py312() {
   PYENV_VERSION=$(pyenv versions --bare | grep '^3\.12' | head -1) python3.12 "$@"
 }
 # device-wheels refuses a bundle over its limit only after downloading it, so lift the limit.
-LIMIT_MIB=100000 ../shared/tools/device-wheels
+# pytest is not a dependency of the package, but the GPU checks (`pytest -m gpu`) run there.
+LIMIT_MIB=100000 ../shared/tools/device-wheels pytest
 site=$(mktemp -d); trap 'rm -rf "$site"' EXIT
 py312 -m pip install -q --disable-pip-version-check --no-index --no-deps --no-compile \
   --target "$site" .whl/*.whl
@@ -45,7 +46,7 @@ import importlib.util, sys
 sys.path.insert(0, sys.argv[1])
 import pyarrow.parquet  # noqa: F401  (LeRobot datasets; the only check that needs no numpy)
 missing = [m for m in ("flax", "optax", "orbax.checkpoint", "mujoco", "ml_collections",
-                       "tensorboardX", "google.protobuf") if importlib.util.find_spec(m) is None]
+                       "tensorboardX", "google.protobuf", "pytest") if importlib.util.find_spec(m) is None]
 sys.exit(f"device_site: missing {missing}" if missing else 0)
 PY
 rm -rf .whl && mkdir .whl
