@@ -78,7 +78,10 @@ def report_counts(report: dict, *, suite: str, scale: float, source: str, policy
     if k is not None and not str(report.get("policy", "")).startswith(f"flow ({k} steps"):
         raise ValueError(f"{source}: policy {report.get('policy')!r} is not flow at {k} steps")
     overall = report["overall"]
-    return {"episodes": overall["episodes"], **{m: overall[m] for m in cpu_study.MILESTONES}}
+    counts = {"episodes": overall["episodes"], **{m: overall[m] for m in cpu_study.MILESTONES}}
+    if "first_goal" in overall:  # the first stage, counted since session 25 (docs/evaluate.md)
+        counts["first_goal"] = overall["first_goal"]
+    return counts
 
 
 def read(suite: str, folder: pathlib.Path = DEFAULT_DIR, curve_folder: pathlib.Path | None = None):
@@ -131,6 +134,28 @@ def markdown(table, labels) -> str:
     return "\n".join(lines)
 
 
+def first_goal_markdown(table, labels) -> str | None:
+    """The first stage's count (``first_goal``) per policy and scale, summed over the seeds,
+    where every report of a cell has it; None where no cell does. On a long task it says
+    how often half the task was done, where success is still 0."""
+    rows, any_cell = [], False
+    for key, by_scale in table.items():
+        cells = []
+        for scale in SCALES:
+            per_seed = by_scale[scale]
+            if per_seed and all("first_goal" in c for c in per_seed.values()):
+                any_cell = True
+                cells.append(f"{sum(c['first_goal'] for c in per_seed.values())} of "
+                             f"{sum(c['episodes'] for c in per_seed.values())} ({len(per_seed)} seeds)")
+            else:
+                cells.append("—")
+        rows.append(f"| {labels[key]} | " + " | ".join(cells) + " |")
+    if not any_cell:
+        return None
+    head = " | ".join(f"noise {s:g}" for s in SCALES)
+    return "\n".join([f"| policy | {head} |", "| --- |" + " --- |" * len(SCALES), *rows])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--suite", choices=sorted(SUITES), action="append", help="default: every suite")
@@ -142,6 +167,10 @@ def main(argv=None) -> int:
         table, labels = read(suite, args.dir)
         print(f"\n{suite}, 16,000 steps, counts summed over training seeds (success / moved / raised / other raised)\n")
         print(markdown(table, labels))
+        stage = first_goal_markdown(table, labels)
+        if stage is not None:
+            print(f"\n{suite}: episodes whose task's first goal held (the first stage of a two-goal task)\n")
+            print(stage)
     return 0
 
 

@@ -155,7 +155,11 @@ def vla_policy(policy, suite, *, replan_steps: int, num_steps: int | None = None
 
 
 MILESTONES = ("moved", "raised", "other_raised")  # Suite.milestones_from_pos, in its order
-OUTCOMES = ("success", *MILESTONES)  # per episode, latched until it succeeds or its budget ends
+# The task's first goal predicate held. A long task asks for two goals at once, so this is its
+# first stage done; a one-goal task scores it exactly when it succeeds.
+STAGES = ("first_goal",)
+OUTCOMES = ("success", *MILESTONES, *STAGES)  # per episode, latched until it succeeds or its budget ends
+COUNTS = (*MILESTONES, *STAGES)  # what reports count per task and suite besides the successes
 
 
 def latch(reached, now, t, budgets):
@@ -175,8 +179,8 @@ def latch(reached, now, t, budgets):
 def outcomes_from_pos(suite, pos, start_pos, task_id):
     """(len(OUTCOMES),) bool in ``OUTCOMES``' order from (E, 3) entity positions now and at
     the episode's start; both backends latch this vector over the episode."""
-    success = jnp.all(suite.predicates_from_pos(pos, task_id))
-    return jnp.concatenate([success[None], suite.milestones_from_pos(pos, start_pos, task_id)])
+    goals = suite.predicates_from_pos(pos, task_id)  # (2,): unused goal slots hold True
+    return jnp.concatenate([jnp.all(goals)[None], suite.milestones_from_pos(pos, start_pos, task_id), goals[:1]])
 
 
 def make_rollout(suite, rpolicy: RolloutPolicy, *, record_frames: bool = False, num_steps: int | None = None):
@@ -365,8 +369,8 @@ def rollout_c(suite, rpolicy: RolloutPolicy | None, task_ids: np.ndarray, flat: 
 
 
 def summarize(suite, task_ids, outcomes: dict, seconds: float) -> dict:
-    """Per-task and per-suite success rates with Wilson intervals, and per milestone
-    (``MILESTONES``) the number of episodes that reached it."""
+    """Per-task and per-suite success rates with Wilson intervals, and per milestone and
+    stage (``COUNTS``) the number of episodes that reached it."""
     successes = outcomes["success"]
     per_task = []
     for t, info in enumerate(suite.tasks):
@@ -375,12 +379,12 @@ def summarize(suite, task_ids, outcomes: dict, seconds: float) -> dict:
         lo_ci, hi_ci = wilson_interval(int(s.sum()), len(s))
         per_task.append({"task": info.name, "instruction": info.instruction, "successes": int(s.sum()),
                          "episodes": len(s), "rate": float(s.mean()), "ci95": [lo_ci, hi_ci],
-                         **{k: int(outcomes[k][mine].sum()) for k in MILESTONES}})
+                         **{k: int(outcomes[k][mine].sum()) for k in COUNTS}})
     total = int(successes.sum())
     lo_ci, hi_ci = wilson_interval(total, len(successes))
     return {"suite": suite.name, "tasks": per_task, "successes": total, "episodes": len(successes),
             "rate": total / len(successes), "ci95": [lo_ci, hi_ci],
-            **{k: int(outcomes[k].sum()) for k in MILESTONES}, "seconds": seconds,
+            **{k: int(outcomes[k].sum()) for k in COUNTS}, "seconds": seconds,
             "episodes_per_s": len(successes) / max(seconds, 1e-9)}
 
 
@@ -389,10 +393,11 @@ def _pct(count, n) -> str:
 
 
 def format_table(results: list[dict]) -> str:
-    """Markdown: success per task and suite (and overall), with the milestones' rates."""
-    head = ["suite", "task", "success", "95% CI", *(k.replace("_", " ") for k in MILESTONES)]
+    """Markdown: success per task and suite (and overall), with the milestones' and the
+    first stage's rates (— where a report predates them)."""
+    head = ["suite", "task", "success", "95% CI", *(k.replace("_", " ") for k in COUNTS)]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-    marks = lambda r, n: " | ".join(_pct(r.get(k), n) for k in MILESTONES)  # noqa: E731
+    marks = lambda r, n: " | ".join(_pct(r.get(k), n) for k in COUNTS)  # noqa: E731
     for r in results:
         for t in r["tasks"]:
             lines.append(f"| {r['suite']} | {t['instruction']} | {100 * t['rate']:.1f}% ({t['successes']}/{t['episodes']}) "
@@ -402,7 +407,7 @@ def format_table(results: list[dict]) -> str:
     if len(results) > 1:
         s, n = sum(r["successes"] for r in results), sum(r["episodes"] for r in results)
         lo, hi = wilson_interval(s, n)
-        total = {k: sum(r[k] for r in results) for k in MILESTONES if all(k in r for r in results)}
+        total = {k: sum(r[k] for r in results) for k in COUNTS if all(k in r for r in results)}
         lines.append(f"| **overall** | | **{100 * s / n:.1f}%** | {100 * lo:.1f}–{100 * hi:.1f} | {marks(total, n)} |")
     return "\n".join(lines)
 
@@ -523,7 +528,7 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         "num_steps": steps,
         "seed": seed, "replan_steps": replan_steps, "noise_scale": noise_scale, "backend": backend, "episodes_per_task": episodes_per_task,
         "suites": results, "overall": {"successes": s, "episodes": n, "rate": s / n, "ci95": list(wilson_interval(s, n)),
-                                       **{k: sum(r[k] for r in results) for k in MILESTONES}},
+                                       **{k: sum(r[k] for r in results) for k in COUNTS}},
         "seconds": sum(r["seconds"] for r in results),
     }
     report["episodes_per_s"] = n / max(report["seconds"], 1e-9)

@@ -24,16 +24,18 @@ def test_wilson_interval_matches_closed_forms():
 
 
 def test_report_table_has_tasks_suites_and_overall():
-    marks = {"moved": 4, "raised": 2, "other_raised": 1}
+    marks = {"moved": 4, "raised": 2, "other_raised": 1, "first_goal": 3}
     suite = {"suite": "s", "successes": 3, "episodes": 4, "rate": 0.75, "ci95": [0.3, 0.95], **marks,
              "tasks": [{"instruction": "do it", "rate": 0.75, "successes": 3, "episodes": 4, "ci95": [0.3, 0.95],
                         **marks}]}
     table = evaluate.format_table([suite, dict(suite, suite="t")])
     assert "do it" in table and "75.0% (3/4)" in table and "**overall**" in table
-    assert table.splitlines()[0].endswith("| moved | raised | other raised |")
-    assert all(line.endswith("| 100% | 50% | 25% |") for line in table.splitlines()[2:])
+    assert table.splitlines()[0].endswith("| moved | raised | other raised | first goal |")
+    assert all(line.endswith("| 100% | 50% | 25% | 75% |") for line in table.splitlines()[2:])
     old = {k: v for k, v in suite.items() if k not in marks}  # a report from before the milestones
-    assert evaluate.format_table([old]).splitlines()[-1].endswith("| — | — | — |")
+    assert evaluate.format_table([old]).splitlines()[-1].endswith("| — | — | — | — |")
+    older = {k: v for k, v in suite.items() if k != "first_goal"}  # ... or before the first stage
+    assert evaluate.format_table([older, older]).splitlines()[-1].endswith("| 100% | 50% | 25% | — |")
 
 
 def test_an_episode_is_over_at_its_first_success_or_at_the_end_of_its_budget():
@@ -42,17 +44,46 @@ def test_an_episode_is_over_at_its_first_success_or_at_the_end_of_its_budget():
     import numpy as np
 
     budgets = np.array([5, 5, 2])
-    steps = [  # what holds after each step (success, moved, raised, other raised), per episode
-        [[1, 1, 0, 0], [0, 1, 0, 0], [0, 0, 0, 0]],  # episode 0 succeeds at step 0
-        [[0, 1, 1, 1], [0, 1, 1, 1], [0, 0, 0, 1]],  # ... so its later milestones are ignored
-        [[1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 1, 1]],  # step 2 is past episode 2's budget of 2
+    assert evaluate.OUTCOMES == ("success", "moved", "raised", "other_raised", "first_goal")
+    steps = [  # what holds after each step (in OUTCOMES' order), per episode
+        [[1, 1, 0, 0, 1], [0, 1, 0, 0, 0], [0, 0, 0, 0, 0]],  # episode 0 succeeds at step 0
+        [[0, 1, 1, 1, 0], [0, 1, 1, 1, 1], [0, 0, 0, 1, 0]],  # ... so its later milestones are ignored
+        [[1, 1, 1, 1, 1], [1, 1, 1, 1, 1], [1, 1, 1, 1, 1]],  # step 2 is past episode 2's budget of 2
     ]
-    expected = [[1, 1, 0, 0], [1, 1, 1, 1], [0, 0, 0, 1]]
+    expected = [[1, 1, 0, 0, 1], [1, 1, 1, 1, 1], [0, 0, 0, 1, 0]]
     for xp in (np, jnp):
         reached = xp.zeros((3, len(evaluate.OUTCOMES)), bool)
         for t, now in enumerate(steps):
             reached = evaluate.latch(reached, xp.asarray(now, bool), t, xp.asarray(budgets))
         np.testing.assert_array_equal(np.asarray(reached), np.asarray(expected, bool))
+
+
+def test_the_first_goal_of_a_two_goal_task_counts_alone():
+    """`first_goal` holds when a long task's first predicate does, whatever its second does;
+    success needs both."""
+    import jax.numpy as jnp
+
+    from driftjax.envs import make_suite, tasks
+
+    suite = make_suite("long", image_size=32)
+    task = [t.name for t in suite.tasks].index("red_on_plate_blue_in_basket")
+    assert suite.tasks[task].goals == ((tasks.ON, "red_cube", "plate"), (tasks.IN, "blue_cube", "basket"))
+    idx = suite.entity_names.index
+    red, blue, plate, basket = idx("red_cube"), idx("blue_cube"), idx("plate"), idx("basket")
+    hh = suite.half_height
+    start = jnp.asarray(suite.nominal[task])
+    red_on_plate = start.at[red].set(start[plate] + jnp.asarray([0.0, 0.0, hh[plate] + hh[red]]))
+    blue_in_basket = start.at[blue].set(start[basket] + jnp.asarray([0.0, 0.0, hh[blue]]))
+    both = red_on_plate.at[blue].set(blue_in_basket[blue])
+
+    def outcome(pos):
+        out = dict(zip(evaluate.OUTCOMES, (bool(v) for v in evaluate.outcomes_from_pos(suite, pos, start, task))))
+        return out["success"], out["first_goal"]
+
+    assert outcome(start) == (False, False)
+    assert outcome(red_on_plate) == (False, True)  # the first stage done
+    assert outcome(blue_in_basket) == (False, False)  # the second goal alone is not the first stage
+    assert outcome(both) == (True, True)
 
 
 @pytest.mark.gpu
@@ -68,6 +99,7 @@ def test_scripted_expert_scores_95_percent_through_the_evaluator(name):
     # that its task does not name, and in a pick-and-place suite a success moved and raised
     for task in result["tasks"]:
         assert task["other_raised"] == 0, task
+        assert task["first_goal"] >= task["successes"], task  # a success holds its first goal too
         if name == "spatial":
             assert task["moved"] >= task["successes"] and task["raised"] >= task["successes"], task
 
@@ -82,6 +114,7 @@ def test_scripted_expert_through_the_evaluator_on_cpu(tmp_path):
     for task in report["suites"][0]["tasks"]:
         assert task["moved"] >= task["successes"] and task["raised"] >= task["successes"], task
         assert task["other_raised"] == 0, task  # the demonstrator never grabs the other cube
+        assert task["first_goal"] == task["successes"], task  # one goal: its first stage is success
     assert (tmp_path / "results_seed0.json").is_file() and (tmp_path / "results_seed0.md").is_file()
     # --videos on the C backend: the episode's GIF, named by outcome and instruction.
     from PIL import Image
@@ -173,7 +206,7 @@ def test_learning_curve_passes_its_noise_scale_to_the_policy(tiny_run, monkeypat
     lc = load_benchmark("learning_curve")
     scales, real = [], evaluate.vla_policy
     monkeypatch.setattr(evaluate, "vla_policy", lambda *a, **k: scales.append(k["noise_scale"]) or real(*a, **k))
-    fake = {"successes": 0, "episodes": 10, "rate": 0.0, "ci95": [0.0, 0.3], **dict.fromkeys(evaluate.MILESTONES, 0)}
+    fake = {"successes": 0, "episodes": 10, "rate": 0.0, "ci95": [0.0, 0.3], **dict.fromkeys(evaluate.COUNTS, 0)}
     monkeypatch.setattr(evaluate, "evaluate_suite_c", lambda suite, rp, **k: fake)
     curve = lc.learning_curve(tiny_run, steps="200", suites="spatial", episodes_per_task=1, noise_scale=0.0)
     assert scales == [0.0] and curve["noise_scale"] == 0.0
@@ -201,7 +234,7 @@ def test_the_report_records_the_samplers_steps(tiny_run, tmp_path, monkeypatch, 
     from driftjax.runtime import load_policy
 
     fake = {"suite": "spatial", "successes": 0, "episodes": 10, "rate": 0.0, "ci95": [0.0, 0.3], "tasks": [],
-            "seconds": 1.0, "episodes_per_s": 10.0, **dict.fromkeys(evaluate.MILESTONES, 0)}
+            "seconds": 1.0, "episodes_per_s": 10.0, **dict.fromkeys(evaluate.COUNTS, 0)}
     monkeypatch.setattr(evaluate, "evaluate_suite_c", lambda suite, rp, **k: dict(fake))
     drift = load_policy(tiny_run)
     assert drift.method == "drift"

@@ -57,6 +57,23 @@ def test_a_suite_without_a_study_reads_every_scale_from_the_reports(tmp_path, su
     assert "4 / 60 / 2 / 0 (2 seeds)" in row and "14 / 60 / 2 / 0 (2 seeds)" in row
 
 
+def test_the_first_stage_is_tabulated_only_where_every_report_counts_it(tmp_path):
+    """`first_goal` (counted since session 25) is summed per scale; a cell with an older
+    report that lacks it shows —, and reports without it anywhere print no such table."""
+    def write(scale, seed, first_goal=None):
+        report = _report(scale, 0, 30, suite="long", policy="flow (1 steps)")  # evaluation seed 42
+        if first_goal is not None:
+            report["overall"]["first_goal"] = first_goal
+        (tmp_path / ns.report_name("long", "flow-1", scale, seed)).write_text(json.dumps(report))
+
+    write(1.0, 42), write(1.0, 43)
+    assert ns.first_goal_markdown(*ns.read("long", tmp_path)) is None
+    write(1.0, 42, 2), write(1.0, 43, 5), write(0.0, 42, 4), write(0.0, 43)
+    text = ns.first_goal_markdown(*ns.read("long", tmp_path))
+    row = next(line for line in text.splitlines() if line.startswith("| pi0.5 flow, 1 step |"))
+    assert row.split(" | ")[1:] == ["7 of 200 (2 seeds)", "—", "— |"]
+
+
 def test_a_flow_report_at_other_steps_is_refused():
     assert ns.flow_steps("flow-5") == 5 and ns.flow_steps("flow-1") == 1 and ns.flow_steps("drift-pdtd") is None
     assert ns.label("flow-3") == "pi0.5 flow, 3 steps" and ns.label("flow-1") == "pi0.5 flow, 1 step"
