@@ -115,17 +115,17 @@ def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes
             else:
                 r = evaluate.evaluate_suite(suite, rp, episodes_per_task=episodes_per_task, seed=seed,
                                             chunk_size=chunk, compiled=executable)
-            per_suite[name] = {k: r[k] for k in ("successes", "episodes", "rate", "ci95", *evaluate.MILESTONES)}
+            per_suite[name] = {k: r[k] for k in ("successes", "episodes", "rate", "ci95", *evaluate.COUNTS)}
         total = lambda key: sum(v[key] for v in per_suite.values())  # noqa: E731
         s, n = total("successes"), total("episodes")
         point = {"step": step, "suites": per_suite, "seconds": round(time.perf_counter() - t0, 2),
                  "overall": {"successes": s, "episodes": n, "rate": s / n,
                              "ci95": list(evaluate.wilson_interval(s, n)),
-                             **{k: total(k) for k in evaluate.MILESTONES}}}
+                             **{k: total(k) for k in evaluate.COUNTS}}}
         points.append(point)
         print(f"step {step}: " + ", ".join(f"{k} {100 * v['rate']:.1f}%" for k, v in per_suite.items())
               + f", overall {100 * s / n:.1f}% ("
-              + ", ".join(f"{k.replace('_', ' ')} {100 * total(k) / n:.0f}%" for k in evaluate.MILESTONES)
+              + ", ".join(f"{k.replace('_', ' ')} {100 * total(k) / n:.0f}%" for k in evaluate.COUNTS)
               + f"; {point['seconds']:.0f} s)", flush=True)
     return {
         "benchmark": "learning_curve", "run": str(run_dir), "device": jax.devices()[0].device_kind,

@@ -325,7 +325,7 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
             "resumed_from_step": resumed_from,  # train_seconds covers only the steps after it
             "final_metrics": metrics,
             "overall": report["overall"],
-            "suites": {s["suite"]: {k: s[k] for k in ("successes", "episodes", "rate", "ci95", *evaluate.MILESTONES, "tasks")
+            "suites": {s["suite"]: {k: s[k] for k in ("successes", "episodes", "rate", "ci95", *evaluate.COUNTS, "tasks")
                                     if k in s}
                        for s in report["suites"]},
             "budget_overrides": BUDGETS[budget]["overrides"], "cell_overrides": CELLS[cell].overrides,

@@ -193,7 +193,7 @@ def test_learning_curve_evaluates_every_checkpoint_like_the_evaluator(tiny_run, 
     for point in curve["points"]:
         report = evaluate.evaluate_run(tiny_run, policy=policies[point["step"]], suites="spatial",
                                        episodes_per_task=1, seed=3, out_dir=tmp_path / str(point["step"]))
-        for key in ("successes", *evaluate.MILESTONES):
+        for key in ("successes", *evaluate.COUNTS):
             assert point["suites"]["spatial"][key] == report["suites"][0][key], key
         assert report["num_steps"] == curve["num_steps"]
         assert point["overall"]["episodes"] == 10
