@@ -16,7 +16,9 @@ object and long the flow runs of sessions 23 and 25, evaluated at every scale). 
 are the flow run sampled at K Euler steps. This script prints, per suite, every policy's
 success / moved / raised / other raised summed over the training seeds at each scale, and the z
 of success and moved against its own scale 1 (two-proportion, episodes treated as independent,
-as in `cpu_study.py`). Nothing is recomputed: it only tabulates.
+as in `cpu_study.py`), and where the reports count it (since session 25), how often the task's
+first goal held (`first_goal`: a long task's first stage). Nothing is recomputed: it only
+tabulates.
 
     PYTHONPATH=. python benchmarks/noise_scale_study.py [--suite spatial|object|goal|long] [--dir D]
 """
