@@ -139,7 +139,9 @@ def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes
 
 def markdown(curve: dict) -> str:
     names = list(curve["points"][0]["suites"])
-    marks = evaluate.MILESTONES
+    # Every count the evaluator reports, less any an older curve's points lack (first_goal
+    # joined in session 25), so an old JSON still renders instead of raising KeyError.
+    marks = [k for k in evaluate.COUNTS if all(k in p["overall"] for p in curve["points"])]
     lines = ["| step | " + " | ".join(names) + " | overall | 95% CI | " + " | ".join(k.replace("_", " ") for k in marks) + " |",
              "| ---: | " + " | ".join("---:" for _ in names) + " | ---: | --- | " + " | ".join("---:" for _ in marks) + " |"]
     for p in curve["points"]:

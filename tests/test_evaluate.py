@@ -202,6 +202,24 @@ def test_learning_curve_evaluates_every_checkpoint_like_the_evaluator(tiny_run, 
         lc.checkpoint_steps(tiny_run, "100,150")
 
 
+def test_learning_curve_markdown_shows_every_count_an_old_curve_has():
+    """The table has a column per evaluator count (first goal included); a curve written
+    before a count existed renders without that column rather than raising."""
+    lc = load_benchmark("learning_curve")
+
+    def point(step, **counts):
+        overall = {"successes": 1, "episodes": 10, "rate": 0.1, "ci95": [0.0, 0.4], **counts}
+        return {"step": step, "suites": {"spatial": {"rate": 0.1}}, "overall": overall}
+
+    new = {k: 2 for k in evaluate.COUNTS}
+    table = lc.markdown({"points": [point(100, **new), point(200, **new)]})
+    assert table.splitlines()[0].endswith("| " + " | ".join(k.replace("_", " ") for k in evaluate.COUNTS) + " |")
+    assert "first goal" in table.splitlines()[0] and table.splitlines()[2].endswith("| 20 |")
+    old = {k: 3 for k in evaluate.MILESTONES}
+    table = lc.markdown({"points": [point(100, **old), point(200, **new)]})
+    assert "first goal" not in table and table.splitlines()[2].endswith("| 30 |")
+
+
 def test_learning_curve_passes_its_noise_scale_to_the_policy(tiny_run, monkeypatch):
     lc = load_benchmark("learning_curve")
     scales, real = [], evaluate.vla_policy
