@@ -474,8 +474,8 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         policy = load_policy(run_dir, use_ema=use_ema)
     # the sampler's integration steps (NFE), as the report and its file name give them
     steps = policy.num_steps_or_default(num_steps) if policy else None
-    if num_steps is not None and steps is not None and steps != num_steps:
-        print(f"--num-steps {num_steps} ignored: {policy.method} heads generate in one pass", flush=True)
+    if policy is not None and (notice := policy.ignored_steps_notice(num_steps)):
+        print(notice, flush=True)
     if policy is not None:
         image_size = policy.model_config.image_size
     else:

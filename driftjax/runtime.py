@@ -58,6 +58,13 @@ class LoadedPolicy:
             return 1
         return self.default_num_steps() if num_steps is None else int(num_steps)
 
+    def ignored_steps_notice(self, num_steps: int | None) -> str | None:
+        """The line to show a caller whose requested ``num_steps`` this head does not use
+        (a drifting head generates in one pass); None when the request is honoured."""
+        if num_steps is None or self.num_steps_or_default(num_steps) == num_steps:
+            return None
+        return f"--num-steps {num_steps} ignored: {self.method} heads generate in one pass"
+
     def sample_normalized(self, obs: models.Observation, key: jax.Array, *, num_steps: int | None = None) -> jax.Array:
         """(B, H, 32) chunks in the normalized action space."""
         steps = self.num_steps_or_default(num_steps)

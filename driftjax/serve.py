@@ -248,8 +248,8 @@ class PolicyServer:
         if num_steps is not None and num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
         self.num_steps = policy.num_steps_or_default(num_steps)
-        if num_steps is not None and num_steps != self.num_steps:
-            logger.warning("--num-steps %d ignored: %s heads generate in one pass", num_steps, policy.method)
+        if notice := policy.ignored_steps_notice(num_steps):
+            logger.warning(notice)
         self.policy = policy
         self.cameras = tuple(cameras)
         self.default_prompt = default_prompt

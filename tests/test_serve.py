@@ -151,6 +151,7 @@ class _FakePolicy:
         return 10
 
     num_steps_or_default = LoadedPolicy.num_steps_or_default  # the real rule, on this fake's default
+    ignored_steps_notice = LoadedPolicy.ignored_steps_notice
 
     def infer(self, images, state, prompt, key, *, num_steps=None):
         self.calls.append((len(images), prompt, num_steps))
