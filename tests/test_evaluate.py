@@ -220,12 +220,18 @@ def test_learning_curve_markdown_shows_every_count_an_old_curve_has():
     assert "first goal" not in table and table.splitlines()[2].endswith("| 30 |")
 
 
+def _no_success_suite_result() -> dict:
+    """What `evaluate_suite_c` returns for ten failed spatial episodes, for tests that only
+    check what is passed to or around the rollouts."""
+    return {"suite": "spatial", "successes": 0, "episodes": 10, "rate": 0.0, "ci95": [0.0, 0.3], "tasks": [],
+            "seconds": 1.0, "episodes_per_s": 10.0, **dict.fromkeys(evaluate.COUNTS, 0)}
+
+
 def test_learning_curve_passes_its_noise_scale_to_the_policy(tiny_run, monkeypatch):
     lc = load_benchmark("learning_curve")
     scales, real = [], evaluate.vla_policy
     monkeypatch.setattr(evaluate, "vla_policy", lambda *a, **k: scales.append(k["noise_scale"]) or real(*a, **k))
-    fake = {"successes": 0, "episodes": 10, "rate": 0.0, "ci95": [0.0, 0.3], **dict.fromkeys(evaluate.COUNTS, 0)}
-    monkeypatch.setattr(evaluate, "evaluate_suite_c", lambda suite, rp, **k: fake)
+    monkeypatch.setattr(evaluate, "evaluate_suite_c", lambda suite, rp, **k: _no_success_suite_result())
     curve = lc.learning_curve(tiny_run, steps="200", suites="spatial", episodes_per_task=1, noise_scale=0.0)
     assert scales == [0.0] and curve["noise_scale"] == 0.0
 
@@ -251,9 +257,7 @@ def test_the_report_records_the_samplers_steps(tiny_run, tmp_path, monkeypatch, 
 
     from driftjax.runtime import load_policy
 
-    fake = {"suite": "spatial", "successes": 0, "episodes": 10, "rate": 0.0, "ci95": [0.0, 0.3], "tasks": [],
-            "seconds": 1.0, "episodes_per_s": 10.0, **dict.fromkeys(evaluate.COUNTS, 0)}
-    monkeypatch.setattr(evaluate, "evaluate_suite_c", lambda suite, rp, **k: dict(fake))
+    monkeypatch.setattr(evaluate, "evaluate_suite_c", lambda suite, rp, **k: _no_success_suite_result())
     drift = load_policy(tiny_run)
     assert drift.method == "drift"
     as_flow = dataclasses.replace(drift, method="flow")  # never rolled out: only its name and steps are read
