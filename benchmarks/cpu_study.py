@@ -7,8 +7,8 @@ which wrote one JSON per run. There are four studies of every policy below: `spa
 (sessions 15-20: the spatial policies trained 16,000 steps and read there, the
 post-training rows 4000 steps from those flow runs), and one of the policies the claims
 compare (no distillation baselines): `long` (seeds 42 and 43 in session 13, seed 44 in
-session 15), and one of flow and smooth MeanFlow alone: `goal16k` (sessions 20 and 21, 16,000
-steps on goal); every policy has the three training seeds 42, 43 and 44. MeanFlow has two
+session 15), and one of flow, smooth MeanFlow and PDTD alone: `goal16k` (sessions 20, 21 and 26,
+16,000 steps on goal); every policy has the three training seeds 42, 43 and 44. MeanFlow has two
 rows: with pi0.5's time embedding (every study's first runs, whose training diverged) and
 with the smooth one (session 20 for the 8000-step studies, its default since session 19).
 This script reads those files at one checkpoint step per policy and prints, per policy,
@@ -98,10 +98,13 @@ LONG_POLICIES = tuple(p for p in OBJECT_POLICIES if p.key not in ("meanflow", "m
 SPATIAL_16K_POLICIES = tuple(dataclasses.replace(p, step=16000) if p.step == 8000 else p
                              for p in OBJECT_POLICIES)
 
-# The 16,000-step runs on goal (sessions 20 and 21) ask one question: does smooth MeanFlow,
-# which moves the cube far less than flow on goal at 8000 steps, catch up with a longer
-# budget? So they hold MeanFlow and the flow runs it is compared with (read at 10 and 1 steps).
-GOAL_16K_POLICIES = tuple(p for p in SPATIAL_16K_POLICIES if p.key in ("flow-10", "flow-1", "meanflow-smooth"))
+# The 16,000-step runs on goal ask two questions: does smooth MeanFlow, which moves the cube
+# far less than flow on goal at 8000 steps, catch up with a longer budget (sessions 20 and
+# 21)? And does PDTD gain from it on a second suite, where on spatial it gained nothing
+# (session 26)? So they hold MeanFlow, PDTD and the flow runs both are compared with (read
+# at 10 and 1 steps).
+GOAL_16K_POLICIES = tuple(p for p in SPATIAL_16K_POLICIES
+                          if p.key in ("flow-10", "flow-1", "meanflow-smooth", "drift-pdtd"))
 
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),
