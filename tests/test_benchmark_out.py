@@ -7,6 +7,7 @@ from tests.benchmark_scripts import load_benchmark
 # script -> (the arguments it needs besides --out, the functions that measure). Each writes
 # its figures into the folder.
 FOLDER_OUT_SCRIPTS = {
+    "amplitude_probe": (["--checkpoint", "run", "--diagnostics", "d.json"], ["probe"]),
     "env_throughput": ([], ["bench"]),
     "eval_throughput": ([], ["random_policy_of"]),
     "latency": ([], ["bench_config"]),
