@@ -64,7 +64,7 @@ def rescaled_unnormalize(unnormalize, action_stats, factors: np.ndarray):
 def probe(run_dir, factors: np.ndarray, out: pathlib.Path, **evaluate_kwargs) -> dict:
     """Evaluates ``run_dir`` with its chunks rescaled by ``factors`` (see `channel_factors`);
     ``evaluate_kwargs`` go to `driftjax.evaluate.evaluate_run`. Returns its report."""
-    import driftjax.data  # noqa: PLC0415 (heavy: jax)
+    import driftjax.data  # noqa: PLC0415 (heavy: the evaluator and its physics)
     from driftjax import evaluate  # noqa: PLC0415
     from driftjax.runtime import load_policy  # noqa: PLC0415
 

@@ -249,7 +249,7 @@ class PolicyServer:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
         self.num_steps = policy.num_steps_or_default(num_steps)
         if notice := policy.ignored_steps_notice(num_steps):
-            logger.warning(notice)
+            logger.warning("%s", notice)
         self.policy = policy
         self.cameras = tuple(cameras)
         self.default_prompt = default_prompt
