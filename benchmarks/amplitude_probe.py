@@ -25,9 +25,8 @@ import pathlib
 
 import jax.numpy as jnp
 import numpy as np
+from chunk_diagnostics import CHANNELS  # the channels its amplitude_ratio is listed by
 from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
-
-CHANNELS = ("dx", "dy", "dz", "dax", "day", "daz", "grip")
 
 
 def channel_factors(amplitude_ratio, channels, power: float) -> np.ndarray:
@@ -53,10 +52,10 @@ def rescaled_unnormalize(unnormalize, action_stats, factors: np.ndarray):
         raw = unnormalize(y, stats)
         if stats is not action_stats:
             return raw
-        where = jnp.where if hasattr(raw, "at") else np.where
-        head = where(keep, raw[..., : len(factors)], mean + factors * (raw[..., : len(factors)] - mean))
-        return raw.at[..., : len(factors)].set(head) if hasattr(raw, "at") else np.concatenate(
-            [head, raw[..., len(factors):]], axis=-1)
+        xp = jnp if isinstance(raw, jnp.ndarray) else np  # traced inside the jitted sampler
+        head = raw[..., : len(factors)]
+        head = xp.where(keep, head, mean + factors * (head - mean))
+        return xp.concatenate([head, raw[..., len(factors):]], axis=-1)
 
     return wrapped
 
@@ -102,8 +101,10 @@ def main(argv=None) -> int:
                                  "factors": dict(zip(CHANNELS, map(float, factors)))}
     path = out / "amplitude_probe.json"
     path.write_text(json.dumps(report, indent=1))
+    from driftjax.evaluate import MILESTONES  # noqa: PLC0415 (loaded by probe already)
+
     o = report["overall"]
-    print(f"{o['successes']} / " + " / ".join(str(o[k]) for k in ("moved", "raised", "other_raised"))
+    print(f"{o['successes']} / " + " / ".join(str(o[k]) for k in MILESTONES)
           + f" of {o['episodes']}; wrote {path}", flush=True)
     return 0
 
