@@ -82,8 +82,8 @@ def report_counts(report: dict, *, suite: str, scale: float, source: str, policy
         raise ValueError(f"{source}: policy {report.get('policy')!r} is not flow at {k} steps")
     overall = report["overall"]
     counts = {"episodes": overall["episodes"], **{m: overall[m] for m in cpu_study.MILESTONES}}
-    if "first_goal" in overall:  # the first stage, counted since session 25 (docs/evaluate.md)
-        counts["first_goal"] = overall["first_goal"]
+    # the stages (a long task's first goal), counted since session 25 (docs/evaluate.md)
+    counts.update({stage: overall[stage] for stage in cpu_study.evaluate.STAGES if stage in overall})
     return counts
 
 
