@@ -101,10 +101,11 @@ SPATIAL_16K_POLICIES = tuple(dataclasses.replace(p, step=16000) if p.step == 800
 # The 16,000-step runs on goal ask two questions: does smooth MeanFlow, which moves the cube
 # far less than flow on goal at 8000 steps, catch up with a longer budget (sessions 20 and
 # 21)? And does PDTD gain from it on a second suite, where on spatial it gained nothing
-# (session 26)? So they hold MeanFlow, PDTD and the flow runs both are compared with (read
-# at 10 and 1 steps).
+# (session 26)? And does PDTD still trail the other drifting geometries there, as at 8000
+# steps (claim 3; session 27)? So they hold MeanFlow, the drifting runs and the flow runs all
+# are compared with (read at 10 and 1 steps).
 GOAL_16K_POLICIES = tuple(p for p in SPATIAL_16K_POLICIES
-                          if p.key in ("flow-10", "flow-1", "meanflow-smooth", "drift-pdtd"))
+                          if p.key in ("flow-10", "flow-1", "meanflow-smooth", "drift-pdtd", "drift-chunk"))
 
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),
