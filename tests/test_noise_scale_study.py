@@ -82,3 +82,20 @@ def test_a_flow_report_at_other_steps_is_refused():
     with pytest.raises(ValueError, match="not flow at 5 steps"):
         ns.report_counts(_report(0.0, 1, 2, policy="flow (10 steps, noise x0)"), suite="goal", scale=0.0,
                          source="r", policy="flow-5")
+
+
+def test_every_shipped_report_is_one_the_study_tabulates():
+    """Each evaluator report in docs/results/noise_scale names a suite, policy, scale and seed
+    the study reads (a report added without its policy in SUITES would be silently left out),
+    and every suite's table reads without error. The learning curves kept beside them
+    (`curve_*`) are not the study's."""
+    reports = [p for p in ns.DEFAULT_DIR.glob("*.json") if not p.name.startswith("curve_")]
+    assert reports
+    for path in reports:
+        suite, policy = path.name.split("_")[:2]
+        assert suite in ns.SUITES and policy in ns.SUITES[suite][1], path.name
+        assert any(path.name == ns.report_name(suite, policy, scale, seed)
+                   for scale in ns.SCALES for seed in ns.SEEDS), path.name
+    for suite in ns.SUITES:
+        table, _ = ns.read(suite)
+        assert all(table[key][1.0] for key in table), suite  # every row has its scale-1 counts
