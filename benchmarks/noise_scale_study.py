@@ -33,6 +33,7 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import cpu_study  # noqa: E402  (the study whose scale-1 counts these extend)
+from driftjax import evaluate  # noqa: E402
 
 DEFAULT_DIR = cpu_study.ROOT / "docs" / "results" / "noise_scale"
 SCALES = (1.0, 0.5, 0.0)
@@ -84,7 +85,7 @@ def report_counts(report: dict, *, suite: str, scale: float, source: str, policy
     overall = report["overall"]
     counts = {"episodes": overall["episodes"], **{m: overall[m] for m in cpu_study.MILESTONES}}
     # the stages (a long task's first goal), counted since session 25 (docs/evaluate.md)
-    counts.update({stage: overall[stage] for stage in cpu_study.evaluate.STAGES if stage in overall})
+    counts.update({stage: overall[stage] for stage in evaluate.STAGES if stage in overall})
     return counts
 
 
