@@ -105,7 +105,8 @@ SPATIAL_16K_POLICIES = tuple(dataclasses.replace(p, step=16000) if p.step == 800
 # steps (claim 3; session 27)? So they hold MeanFlow, the drifting runs and the flow runs all
 # are compared with (read at 10 and 1 steps).
 GOAL_16K_POLICIES = tuple(p for p in SPATIAL_16K_POLICIES
-                          if p.key in ("flow-10", "flow-1", "meanflow-smooth", "drift-pdtd", "drift-chunk"))
+                          if p.key in ("flow-10", "flow-1", "meanflow-smooth", "drift-pdtd", "drift-chunk",
+                                       "drift-step"))
 
 STUDIES = {
     "spatial": (DEFAULT_DIR, POLICIES),

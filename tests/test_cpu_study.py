@@ -101,7 +101,8 @@ def test_the_16k_study_reads_scratch_runs_at_16000_and_post_training_at_4000():
 def test_the_goal_16k_study_reads_flow_meanflow_and_drifting_at_16000():
     steps = {p.key: p.step for p in cs.GOAL_16K_POLICIES}
     assert steps == {"flow-10": 16000, "flow-1": 16000, "meanflow-smooth": 16000, "drift-pdtd": 16000,
-                     "drift-chunk": 16000}
+                     "drift-chunk": 16000, "drift-step": 16000}
     files = dict((p.key, p.files) for p in cs.GOAL_16K_POLICIES)
     assert files["drift-pdtd"][43] == "curve_drift_pdtd_g8_s43.json"
     assert files["drift-chunk"][44] == "curve_drift_chunk_g8_s44.json"
+    assert files["drift-step"][42] == "curve_drift_step_g8_s42.json"
