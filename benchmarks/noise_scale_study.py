@@ -13,7 +13,7 @@ same episodes (10 per task, evaluation seed 42), kept in ``docs/results/noise_sc
 
 (sessions 22 to 27; the checkpoints are those the 16,000-step studies' files name, and on
 object and long the flow runs of sessions 23 and 25, evaluated at every scale; goal's PDTD
-runs are session 26's, its chunk-wise runs session 27's). `flow-K` rows
+runs are session 26's, its chunk-wise and step-wise runs session 27's). `flow-K` rows
 are the flow run sampled at K Euler steps. This script prints, per suite, every policy's
 success / moved / raised / other raised summed over the training seeds at each scale, and the z
 of success and moved against its own scale 1 (two-proportion, episodes treated as independent,
@@ -48,7 +48,7 @@ SUITES = {
     "object": (None, ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1")),
     "long": (None, ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1")),
     "goal": ("goal16k", ("flow-10", "flow-5", "flow-3", "flow-2", "flow-1", "meanflow-smooth", "drift-pdtd",
-                         "drift-chunk")),
+                         "drift-chunk", "drift-step")),
 }
 EPISODES_PER_TASK, EVAL_SEED = 10, 42  # the CPU study's evaluation, which every report must repeat
 
