@@ -7,8 +7,9 @@ which wrote one JSON per run. There are four studies of every policy below: `spa
 (sessions 15-20: the spatial policies trained 16,000 steps and read there, the
 post-training rows 4000 steps from those flow runs), and one of the policies the claims
 compare (no distillation baselines): `long` (seeds 42 and 43 in session 13, seed 44 in
-session 15), and one of flow, smooth MeanFlow and PDTD alone: `goal16k` (sessions 20, 21 and 26,
-16,000 steps on goal); every policy has the three training seeds 42, 43 and 44. MeanFlow has two
+session 15), and one of flow, smooth MeanFlow and the three drifting geometries alone:
+`goal16k` (sessions 20, 21, 26 and 27, 16,000 steps on goal); every policy has the three
+training seeds 42, 43 and 44. MeanFlow has two
 rows: with pi0.5's time embedding (every study's first runs, whose training diverged) and
 with the smooth one (session 20 for the 8000-step studies, its default since session 19).
 This script reads those files at one checkpoint step per policy and prints, per policy,
