@@ -126,26 +126,6 @@ def test_scripted_expert_through_the_evaluator_on_cpu(tmp_path):
         assert gif.n_frames > 10 and gif.size[0] >= 128
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A tiny policy trained for 200 steps on a synthetic LIBERO-named dataset, with its
-    step-100 and step-200 checkpoints kept."""
-    import subprocess
-    import sys
-
-    from driftjax.data.synthetic import write_synthetic_dataset
-
-    tmp = tmp_path_factory.mktemp("tiny_run")
-    data = write_synthetic_dataset(tmp / "data", lengths=(30, 25, 40, 20), image_size=32)
-    run = tmp / "run"
-    cmd = [sys.executable, "-m", "driftjax.train", "--config", "tiny", f"--config.data.path={data}",
-           f"--config.run_dir={run}", "--config.train.steps=200", "--config.train.save_every=100",
-           "--config.train.keep_every=100", "--config.train.log_every=50", "--config.train.progress=False"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
-    assert out.returncode == 0, out.stderr[-3000:]
-    return run
-
-
 def test_a_trained_policy_evaluates_end_to_end_on_cpu(tiny_run, tmp_path):
     """The trained policy runs through `python -m driftjax.evaluate`; the report is written
     and the evaluation is deterministic."""

@@ -1,0 +1,223 @@
+"""What a chunked policy does between its chunks, in closed loop (MuJoCo C physics).
+
+The offline chunk diagnostics (`chunk_diagnostics.py`) score one chunk at a time against the
+demonstrations. A chunked policy is executed differently: every R control steps it samples a
+fresh chunk from fresh noise and drops the rest of the old one. This probe rolls a checkpoint
+out as `driftjax.evaluate` does (same episodes, same noise keys, same outcomes) and measures
+what only the closed loop shows:
+
+* **jumps**: the mean |a_t - a_{t-1}| of the executed actions, at chunk boundaries (the first
+  step of a new chunk) and within chunks, per channel group; their ratio is how much the
+  policy jerks when it replans;
+* **replan disagreement**: the mean |new chunk[k] - old chunk[k + R]| over the steps both
+  chunks planned, at each replan: how far the new plan departs from the one it replaces;
+* **gripper switches**: how often per episode the executed gripper command crosses from
+  open (below -0.5) to closed (above +0.5) or back; wavering inside the band does not count.
+
+Two interventions test what those numbers suggest: ``--replan-steps`` (execute more or less
+of each chunk) and ``--noise persistent`` (every replan of an episode starts from the same
+noise, so a one-step generator keeps its sampled mode instead of drawing a new one).
+
+    python benchmarks/closed_loop_probe.py --checkpoint RUN --suite goal --episodes-per-task 10 \
+        --seed 42 [--replan-steps 5] [--noise fresh|persistent] [--num-steps K] --out OUT
+
+Writes ``OUT/closed_loop_r<R>_<noise>_seed<S>.json`` and prints a summary. Only the C backend:
+the probe records every executed action, which the MJX rollout keeps on the device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import pathlib
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from driftjax import evaluate
+from driftjax.compile_cache import enable_compilation_cache
+from driftjax.envs import cpu_sim, make_suite
+from driftjax.runtime import load_policy
+from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
+
+# Channel groups of the 7-d action: end-effector translation, rotation, gripper.
+GROUPS = {"translation": slice(0, 3), "rotation": slice(3, 6), "gripper": slice(6, 7)}
+NOISE_MODES = ("fresh", "persistent")
+
+
+def _group_means(values: np.ndarray, weights: np.ndarray) -> dict[str, float | None]:
+    """values (M, 7), weights (M,) -> per group the weighted mean of |values| (None if no weight)."""
+    total = float(weights.sum())
+    out = {}
+    for name, sl in GROUPS.items():
+        out[name] = None if total == 0 else float((np.abs(values[:, sl]).mean(axis=1) * weights).sum() / total)
+    return out
+
+
+GRIP_BAND = 0.5  # |command| beyond which the gripper counts as commanded open (< 0) or closed (> 0)
+
+
+def gripper_switches(grip: np.ndarray, live: np.ndarray) -> np.ndarray:
+    """(N, T) gripper commands in [-1, 1], (N, T) live mask -> (N,) int: the crossings from
+    open (< -GRIP_BAND) to closed (> +GRIP_BAND) or back among each episode's live steps
+    (a hysteresis count, so noise around one side never counts)."""
+    n, t = grip.shape
+    side = np.zeros(n, np.int8)  # 0 until the first command outside the band
+    count = np.zeros(n, np.int64)
+    for i in range(t):
+        now = np.where(grip[:, i] > GRIP_BAND, 1, np.where(grip[:, i] < -GRIP_BAND, -1, 0)).astype(np.int8)
+        now = np.where(live[:, i], now, 0)
+        count += (now != 0) & (side != 0) & (now != side)
+        side = np.where(now != 0, now, side)
+    return count
+
+
+def jump_statistics(actions: np.ndarray, live: np.ndarray, replan_steps: int) -> dict:
+    """Executed-action jumps at chunk boundaries and within chunks.
+
+    Args:
+      actions: (N, T, 7) executed actions (episode n's step t).
+      live: (N, T) bool, the steps each episode was still running (a jump counts when both
+        of its steps were).
+      replan_steps: R; a new chunk starts at every step t with t % R == 0.
+    Returns:
+      {"within", "boundary", "ratio"}: each per group of ``GROUPS``; "ratio" is
+      boundary / within (None where either is missing or within is 0), and
+      "gripper_switches_per_episode": `gripper_switches` over the live steps, mean per episode.
+    """
+    actions, live = np.asarray(actions, np.float64), np.asarray(live, bool)
+    n, t = live.shape
+    diffs = (actions[:, 1:] - actions[:, :-1]).reshape(-1, actions.shape[-1])  # jump into step 1..T-1
+    both = (live[:, 1:] & live[:, :-1]).reshape(-1)
+    boundary = np.broadcast_to(np.arange(1, t) % replan_steps == 0, (n, t - 1)).reshape(-1)
+    within = _group_means(diffs, (both & ~boundary).astype(np.float64))
+    at_boundary = _group_means(diffs, (both & boundary).astype(np.float64))
+    ratio = {k: (None if at_boundary[k] is None or not within[k] else at_boundary[k] / within[k]) for k in GROUPS}
+    switches = gripper_switches(actions[..., 6], live)
+    return {"within": within, "boundary": at_boundary, "ratio": ratio,
+            "gripper_switches_per_episode": float(switches.mean()) if n else 0.0}
+
+
+def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy, task_ids: np.ndarray, flat: dict, keys: np.ndarray, *,
+                  replan_steps: int, persistent_noise: bool = False):
+    """Episodes (N,) on MuJoCo C as `evaluate.rollout_c`, recording what they execute.
+
+    ``rpolicy`` must return whole chunks (built with ``replan_steps`` = the action horizon H);
+    the first ``replan_steps`` actions of each are executed. With ``persistent_noise`` every
+    replan of an episode draws the noise of its first one.
+    Returns (outcomes: ``evaluate.OUTCOMES`` -> (N,) bool, actions (N, T, 7), live (N, T) bool,
+    disagreement (M, 7): |new - old| averaged over the overlap, one row per live replan after the first).
+    """
+    horizon = rpolicy.replan_steps
+    if not 1 <= replan_steps <= horizon:
+        raise ValueError(f"replan_steps={replan_steps} must be within 1..{horizon} (the action horizon)")
+    sim = cpu_sim.CBatch(suite, task_ids, flat)
+    budgets = np.asarray([suite.tasks[t].max_steps for t in task_ids])
+    tids = jnp.asarray(task_ids, jnp.int32)
+    start_pos = jnp.asarray(sim.privileged()["pos"])
+    outcomes_now = jax.jit(jax.vmap(functools.partial(evaluate.outcomes_from_pos, suite)))
+    render, proprio = cpu_sim.make_renderer(suite), cpu_sim.proprio_fn()
+    n, steps = len(task_ids), int(budgets.max())
+    reached = np.zeros((n, len(evaluate.OUTCOMES)), bool)
+    actions, live = np.zeros((n, steps, 7), np.float32), np.zeros((n, steps), bool)
+    disagreement, chunk = [], None
+    for t in range(steps):
+        live[:, t] = (t < budgets) & ~reached[:, 0]
+        if t % replan_steps == 0:
+            imgs = render(sim)
+            obs = {"image": imgs[:, 0], "wrist_image": imgs[:, 1], "state": proprio(sim)}
+            new = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, tids, jnp.asarray(keys),
+                                                    0 if persistent_noise else t))
+            if chunk is not None and replan_steps < horizon and live[:, t].any():
+                overlap = np.abs(new[:, : horizon - replan_steps] - chunk[:, replan_steps:]).mean(axis=1)
+                disagreement.append(overlap[live[:, t]])
+            chunk = new
+        actions[:, t] = chunk[:, t % replan_steps]
+        sim.step(actions[:, t])
+        now = np.asarray(outcomes_now(jnp.asarray(sim.privileged()["pos"]), start_pos, tids))
+        reached = evaluate.latch(reached, now, t, budgets)
+        if reached[:, 0].all():
+            actions, live = actions[:, : t + 1], live[:, : t + 1]
+            break
+    rows = np.concatenate(disagreement) if disagreement else np.zeros((0, 7), np.float32)
+    return dict(zip(evaluate.OUTCOMES, reached.T)), actions, live, rows
+
+
+def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: int = 10, seed: int = 42,
+                      replan_steps: int = 5, noise: str = "fresh", num_steps: int | None = None,
+                      noise_scale: float = 1.0, use_ema: bool = True) -> dict:
+    """Rolls ``run_dir``'s policy out on one suite and returns the probe's report (see module doc)."""
+    if noise not in NOISE_MODES:
+        raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
+    policy = load_policy(run_dir, use_ema=use_ema)
+    suite = make_suite(suite_name, image_size=policy.model_config.image_size)
+    horizon = policy.model_config.action_horizon
+    rpolicy = evaluate.vla_policy(policy, suite, replan_steps=horizon, num_steps=num_steps, noise_scale=noise_scale)
+    task_ids, flat, keys = evaluate.episode_table(suite, episodes_per_task, seed)
+    start = time.perf_counter()
+    outcomes, actions, live, disagreement = probe_rollout(suite, rpolicy, task_ids, flat, keys,
+                                                          replan_steps=replan_steps,
+                                                          persistent_noise=noise == "persistent")
+    seconds = time.perf_counter() - start
+    summary = evaluate.summarize(suite, task_ids, outcomes, seconds)
+    return {
+        "benchmark": "closed_loop_probe", "run": str(run_dir), "step": policy.step, "method": policy.method,
+        "num_steps": policy.num_steps_or_default(num_steps), "noise_scale": noise_scale, "use_ema": use_ema,
+        "device": jax.devices()[0].device_kind, "backend": "c", "suite": suite_name, "seed": seed,
+        "episodes_per_task": episodes_per_task, "replan_steps": replan_steps, "action_horizon": horizon,
+        "noise": noise, "episodes": len(task_ids),
+        "outcomes": {"successes": summary["successes"], **{k: summary[k] for k in evaluate.COUNTS}},
+        "per_task": [{k: t[k] for k in ("task", "successes", *evaluate.COUNTS)} for t in summary["tasks"]],
+        "jumps": jump_statistics(actions, live, replan_steps),
+        "replan_disagreement": _group_means(disagreement, np.ones(len(disagreement))),
+        "replans_compared": int(len(disagreement)),
+        "live_steps_per_episode": float(live.sum(axis=1).mean()),
+        "seconds": seconds,
+    }
+
+
+def _fmt(x) -> str:
+    return "—" if x is None else f"{x:.3f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="a run directory written by driftjax.train")
+    ap.add_argument("--suite", default="goal", choices=evaluate.SUITES)
+    ap.add_argument("--episodes-per-task", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=42)
+    ap.add_argument("--replan-steps", type=int, default=5)
+    ap.add_argument("--noise", choices=NOISE_MODES, default="fresh",
+                    help="fresh: new noise at every replan (as driftjax.evaluate); persistent: each episode's first noise")
+    ap.add_argument("--num-steps", type=int, default=None, help="flow integration steps (default: the method's)")
+    ap.add_argument("--noise-scale", type=float, default=1.0)
+    ap.add_argument("--no-ema", action="store_true")
+    ap.add_argument("--out", required=True, help="folder for closed_loop_r<R>_<noise>_seed<S>.json")
+    args = ap.parse_args(argv)
+    if args.replan_steps < 1:
+        ap.error(f"--replan-steps must be >= 1, got {args.replan_steps}")
+    if not args.noise_scale >= 0:
+        ap.error(f"--noise-scale must be >= 0, got {args.noise_scale}")
+    out = output_dir(args.out, "closed_loop_*.json")
+    enable_compilation_cache()
+    report = closed_loop_probe(args.checkpoint, suite_name=args.suite, episodes_per_task=args.episodes_per_task,
+                               seed=args.seed, replan_steps=args.replan_steps, noise=args.noise,
+                               num_steps=args.num_steps, noise_scale=args.noise_scale, use_ema=not args.no_ema)
+    path = out / f"closed_loop_r{args.replan_steps}_{args.noise}_seed{args.seed}.json"
+    path.write_text(json.dumps(report, indent=2))
+    o, j = report["outcomes"], report["jumps"]
+    print(f"{report['method']} ({report['num_steps']} steps), {args.suite}, R = {args.replan_steps}, {args.noise} noise: "
+          f"{o['successes']}/{report['episodes']} success, {o['moved']} moved, {o['raised']} raised")
+    for g in GROUPS:
+        print(f"  {g:11s} jump within {_fmt(j['within'][g])}  at boundary {_fmt(j['boundary'][g])}  "
+              f"ratio {_fmt(j['ratio'][g])}  replan disagreement {_fmt(report['replan_disagreement'][g])}")
+    print(f"  gripper switches per episode {j['gripper_switches_per_episode']:.1f}; wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

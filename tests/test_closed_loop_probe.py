@@ -1,0 +1,75 @@
+"""benchmarks/closed_loop_probe.py: its statistics on hand-made actions, and its rollout
+against the evaluator's on the same episodes."""
+
+import json
+
+import numpy as np
+import pytest
+
+from driftjax import evaluate
+from tests.benchmark_scripts import load_benchmark
+
+probe = load_benchmark("closed_loop_probe")
+
+
+def test_jumps_split_at_chunk_boundaries_and_skip_finished_steps():
+    # Two episodes, R = 3: actions constant within each chunk, so every jump is a boundary's.
+    chunks = np.array([[0.0, 0.3, -0.3], [0.1, 0.1, 0.5]])  # (N, chunks) translation value per chunk
+    actions = np.zeros((2, 9, 7))
+    actions[..., :3] = np.repeat(chunks, 3, axis=1)[..., None]
+    actions[..., 3:6] = 0.2 * np.arange(9)[None, :, None]  # rotation ramps by 0.2 every step
+    live = np.ones((2, 9), bool)
+    live[1, 6:] = False  # episode 1 ended after step 5: its jump into step 6 does not count
+    stats = probe.jump_statistics(actions, live, replan_steps=3)
+    # boundaries at steps 3 and 6: |0.3-0|, |-0.3-0.3| for episode 0; |0.1-0.1| for episode 1
+    assert stats["boundary"]["translation"] == pytest.approx((0.3 + 0.6 + 0.0) / 3)
+    assert stats["within"]["translation"] == pytest.approx(0.0)
+    assert stats["ratio"]["translation"] is None  # nothing to divide by
+    assert stats["within"]["rotation"] == pytest.approx(0.2) and stats["ratio"]["rotation"] == pytest.approx(1.0)
+    assert stats["gripper_switches_per_episode"] == 0.0
+
+
+def test_gripper_switches_count_crossings_of_the_band_only():
+    grip = np.array([[-1.0, 0.2, -0.3, 1.0, 0.4, 0.9, -0.8, 0.3],   # open, closed, open: 2
+                     [0.0, 0.4, -0.4, 0.45, -0.2, 0.0, 0.1, 0.2],  # never leaves the band: 0
+                     [1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0]])  # 7, but only 4 live steps: 3
+    live = np.ones_like(grip, bool)
+    live[2, 4:] = False
+    assert probe.gripper_switches(grip, live).tolist() == [2, 0, 3]
+
+
+def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
+    """Fresh noise, replanning every 5 steps: the same outcomes as `evaluate.rollout_c` on the
+    same episodes (the probe executes the first 5 actions of the whole chunk the evaluator
+    would cut to 5), every executed action in [-1, 1]; persistent noise changes the actions."""
+    from driftjax.envs import make_suite
+    from driftjax.runtime import load_policy
+
+    policy = load_policy(tiny_run)
+    suite = make_suite("spatial", image_size=policy.model_config.image_size)
+    task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=3)
+    keep = np.array([0, 4, 7])  # three tasks keep the test short
+    task_ids, keys = task_ids[keep], keys[keep]
+    flat = {k: v[keep] for k, v in flat.items()}
+    expected, _ = evaluate.rollout_c(suite, evaluate.vla_policy(policy, suite, replan_steps=5), task_ids, flat, keys)
+    whole = evaluate.vla_policy(policy, suite, replan_steps=policy.model_config.action_horizon)
+    outcomes, actions, live, disagreement = probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=5)
+    for k in evaluate.OUTCOMES:
+        np.testing.assert_array_equal(outcomes[k], expected[k], err_msg=k)
+    assert np.abs(actions).max() <= 1.0 and live[:, 0].all()
+    assert disagreement.shape[1] == 7 and len(disagreement) == live[:, 5::5].sum()
+    _, persistent, _, _ = probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=5,
+                                              persistent_noise=True)
+    steps = min(actions.shape[1], persistent.shape[1])
+    np.testing.assert_array_equal(persistent[:, :5], actions[:, :5])  # the first chunk's noise is the same
+    assert not np.allclose(persistent[:, 5:steps], actions[:, 5:steps])
+    with pytest.raises(ValueError, match="within 1..10"):
+        probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=11)
+
+    # The script writes the report it prints.
+    assert probe.main(["--checkpoint", str(tiny_run), "--suite", "spatial", "--episodes-per-task", "1",
+                       "--replan-steps", "10", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "closed_loop_r10_fresh_seed42.json").read_text())
+    assert report["episodes"] == 10 and report["replan_steps"] == 10 and report["replans_compared"] == 0
+    assert report["replan_disagreement"]["translation"] is None  # R = H: no overlap to compare
+    assert set(report["jumps"]["boundary"]) == set(probe.GROUPS)
