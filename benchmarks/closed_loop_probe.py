@@ -21,7 +21,9 @@ noise, so a one-step generator keeps its sampled mode instead of drawing a new o
     python benchmarks/closed_loop_probe.py --checkpoint RUN --suite goal --episodes-per-task 10 \
         --seed 42 [--replan-steps 5] [--noise fresh|persistent] [--num-steps K] --out OUT
 
-Writes ``OUT/closed_loop_r<R>_<noise>_seed<S>.json`` and prints a summary. Only the C backend:
+Writes ``OUT/closed_loop_r<R>_<noise>_seed<S>.json`` and prints a summary;
+``--demos DATASET --out OUT`` measures a dataset's demonstrations the same way (the reference),
+``--table DIR`` tabulates every probe report under DIR (seeds pooled). Only the C backend:
 the probe records every executed action, which the MJX rollout keeps on the device.
 """
 
@@ -102,6 +104,25 @@ def jump_statistics(actions: np.ndarray, live: np.ndarray, replan_steps: int) ->
             "gripper_switches_per_episode": float(switches.mean()) if n else 0.0}
 
 
+def demonstration_reference(root) -> dict:
+    """The same figures for a LeRobot dataset's demonstrations (actions under ``"actions"``):
+    every step-to-step jump counts as "within" (a demonstrator has no chunks), and the
+    gripper switches per episode; what a policy that moves like its demos would show."""
+    from driftjax.data.lerobot import LeRobotDataset  # noqa: PLC0415
+
+    ds = LeRobotDataset(root, keys=["actions"])
+    actions = ds.numeric("actions")
+    diffs, switches = [], []
+    for ep in ds.episodes:
+        a = np.asarray(actions[ep.start: ep.start + ep.length], np.float64)
+        diffs.append(a[1:, :7] - a[:-1, :7])
+        switches.append(gripper_switches(a[None, :, 6], np.ones((1, len(a)), bool))[0])
+    diffs = np.concatenate(diffs)
+    return {"benchmark": "closed_loop_probe", "demonstrations": str(root), "episodes": ds.num_episodes,
+            "jumps": {"within": _group_means(diffs, np.ones(len(diffs))),
+                      "gripper_switches_per_episode": float(np.mean(switches))}}
+
+
 def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy, task_ids: np.ndarray, flat: dict, keys: np.ndarray, *,
                   replan_steps: int, persistent_noise: bool = False):
     """Episodes (N,) on MuJoCo C as `evaluate.rollout_c`, recording what they execute.
@@ -166,6 +187,7 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     summary = evaluate.summarize(suite, task_ids, outcomes, seconds)
     return {
         "benchmark": "closed_loop_probe", "run": str(run_dir), "step": policy.step, "method": policy.method,
+        "geometry": policy.config["drift"]["geometry"] if policy.method == "drift" else None,
         "num_steps": policy.num_steps_or_default(num_steps), "noise_scale": noise_scale, "use_ema": use_ema,
         "device": jax.devices()[0].device_kind, "backend": "c", "suite": suite_name, "seed": seed,
         "episodes_per_task": episodes_per_task, "replan_steps": replan_steps, "action_horizon": horizon,
@@ -184,9 +206,49 @@ def _fmt(x) -> str:
     return "—" if x is None else f"{x:.3f}"
 
 
+def policy_name(report: dict) -> str:
+    """"flow-10", "drift-pdtd", ...: the method, with the flow steps or drifting geometry."""
+    if report["method"] == "drift":
+        return f"drift-{report['geometry']}"
+    return f"{report['method']}-{report['num_steps']}"
+
+
+def _mean_std(values) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return "—"
+    sd = f" ± {np.std(values, ddof=1):.2f}" if len(values) > 1 else ""
+    return f"{np.mean(values):.2f}{sd}"
+
+
+def table(reports: list[dict]) -> str:
+    """Markdown, one row per (policy, R, noise): outcomes summed over the reports (seeds),
+    the probe's figures as mean ± sample std over them."""
+    rows: dict[tuple, list[dict]] = {}
+    for r in reports:
+        rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
+    head = ["policy", "suite", "R", "noise", "runs", "success / moved / raised / other raised",
+            "boundary / within jump (transl.)", "(gripper)", "replan disagreement (transl.)", "(gripper)",
+            "gripper switches / episode"]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for (name, r, noise, suite), group in sorted(rows.items()):
+        counts = [sum(g["outcomes"][k] for g in group) for k in ("successes", *evaluate.COUNTS[:3])]
+        episodes = sum(g["episodes"] for g in group)
+        ratio = lambda k: _mean_std(g["jumps"]["ratio"][k] for g in group)  # noqa: E731
+        dis = lambda k: _mean_std(g["replan_disagreement"][k] for g in group)  # noqa: E731
+        switches = _mean_std(g["jumps"]["gripper_switches_per_episode"] for g in group)
+        lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' / '.join(map(str, counts))} of {episodes} "
+                     f"| {ratio('translation')} | {ratio('gripper')} | {dis('translation')} | {dis('gripper')} | {switches} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", required=True, help="a run directory written by driftjax.train")
+    ap.add_argument("--checkpoint", help="a run directory written by driftjax.train")
+    ap.add_argument("--demos", metavar="DATASET",
+                    help="instead of probing: the demonstrations' figures (to OUT/closed_loop_demos.json)")
+    ap.add_argument("--table", metavar="DIR",
+                    help="instead of probing: tabulate every closed_loop_*.json under DIR (to DIR/closed_loop.md)")
     ap.add_argument("--suite", default="goal", choices=evaluate.SUITES)
     ap.add_argument("--episodes-per-task", type=int, default=10)
     ap.add_argument("--seed", type=int, default=42)
@@ -196,8 +258,29 @@ def main(argv=None) -> int:
     ap.add_argument("--num-steps", type=int, default=None, help="flow integration steps (default: the method's)")
     ap.add_argument("--noise-scale", type=float, default=1.0)
     ap.add_argument("--no-ema", action="store_true")
-    ap.add_argument("--out", required=True, help="folder for closed_loop_r<R>_<noise>_seed<S>.json")
+    ap.add_argument("--out", help="folder for closed_loop_r<R>_<noise>_seed<S>.json")
     args = ap.parse_args(argv)
+    if args.table:
+        paths = [p for p in sorted(pathlib.Path(args.table).rglob("closed_loop_*.json")) if p.name != "closed_loop_demos.json"]
+        if not paths:
+            ap.error(f"--table {args.table}: no closed_loop_*.json reports under it")
+        text = table([json.loads(p.read_text()) for p in paths])
+        (pathlib.Path(args.table) / "closed_loop.md").write_text(text + "\n")
+        print(text)
+        return 0
+    if args.demos:
+        if not args.out:
+            ap.error("--demos needs --out")
+        ref = demonstration_reference(args.demos)
+        path = output_dir(args.out, "closed_loop_demos.json") / "closed_loop_demos.json"
+        path.write_text(json.dumps(ref, indent=2))
+        w = ref["jumps"]["within"]
+        print(f"{ref['episodes']} demonstrations: step-to-step jump translation {_fmt(w['translation'])}, rotation "
+              f"{_fmt(w['rotation'])}, gripper {_fmt(w['gripper'])}; gripper switches per episode "
+              f"{ref['jumps']['gripper_switches_per_episode']:.2f}; wrote {path}")
+        return 0
+    if not (args.checkpoint and args.out):
+        ap.error("--checkpoint and --out are required (or --demos DATASET, or --table DIR)")
     if args.replan_steps < 1:
         ap.error(f"--replan-steps must be >= 1, got {args.replan_steps}")
     if not args.noise_scale >= 0:

@@ -73,3 +73,28 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     assert report["episodes"] == 10 and report["replan_steps"] == 10 and report["replans_compared"] == 0
     assert report["replan_disagreement"]["translation"] is None  # R = H: no overlap to compare
     assert set(report["jumps"]["boundary"]) == set(probe.GROUPS)
+
+    # --table pools the reports under a folder into one row per (policy, R, noise).
+    assert probe.main(["--table", str(tmp_path)]) == 0
+    text = (tmp_path / "closed_loop.md").read_text()
+    row = [line for line in text.splitlines() if line.startswith(f"| {probe.policy_name(report)} | spatial | 10 | fresh | 1 |")]
+    o = report["outcomes"]
+    assert len(row) == 1 and f"{o['successes']} / {o['moved']} / {o['raised']} / {o['other_raised']} of 10" in row[0]
+    with pytest.raises(SystemExit):
+        probe.main(["--table", str(tmp_path / "empty")])
+
+
+def test_the_demonstrations_reference_never_jumps_across_episodes(tmp_path):
+    from driftjax.data.lerobot import LeRobotDataset
+    from driftjax.data.synthetic import write_synthetic_dataset
+
+    root = write_synthetic_dataset(tmp_path / "data", lengths=(6, 9, 4))
+    actions = LeRobotDataset(root, keys=["actions"]).numeric("actions").astype(np.float64)
+    episodes = np.split(actions, [6, 15])
+    jumps = np.concatenate([np.abs(np.diff(e, axis=0)) for e in episodes])  # 5 + 8 + 3 rows, none across
+    ref = probe.demonstration_reference(root)
+    assert ref["episodes"] == 3
+    assert ref["jumps"]["within"]["translation"] == pytest.approx(jumps[:, :3].mean())
+    assert ref["jumps"]["within"]["gripper"] == pytest.approx(jumps[:, 6].mean())
+    switches = [probe.gripper_switches(e[None, :, 6], np.ones((1, len(e)), bool))[0] for e in episodes]
+    assert ref["jumps"]["gripper_switches_per_episode"] == pytest.approx(np.mean(switches))
