@@ -11,6 +11,10 @@ what only the closed loop shows:
   policy jerks when it replans;
 * **replan disagreement**: the mean |new chunk[k] - old chunk[k + R]| over the steps both
   chunks planned, at each replan: how far the new plan departs from the one it replaces;
+* **reach**: the closest the end effector came to the task's named object (entity ``a`` of
+  its first goal, the one ``moved`` scores) and to any other movable object of the scene,
+  per episode: tells a policy that never gets to the object from one that gets there and
+  fails to take it, or goes for the wrong one;
 * **gripper switches**: how often per episode the executed gripper command crosses from
   open (below -0.5) to closed (above +0.5) or back; wavering inside the band does not count.
 
@@ -123,6 +127,19 @@ def demonstration_reference(root) -> dict:
                       "gripper_switches_per_episode": float(np.mean(switches))}}
 
 
+REACH_M = (0.03, 0.05)  # closest-approach thresholds reported, metres (a cube is 4 cm across)
+
+
+def reach_statistics(min_target: np.ndarray, min_other: np.ndarray) -> dict:
+    """Per-episode closest approaches (N,) in metres (``min_other`` inf where the scene has
+    no other movable object) -> median to the named object, the fraction of episodes within
+    each of ``REACH_M`` of it, and the fraction that came closer to another object than to it."""
+    min_target, min_other = np.asarray(min_target, np.float64), np.asarray(min_other, np.float64)
+    return {"median_m": float(np.median(min_target)),
+            "within": {f"{r:g}": float((min_target <= r).mean()) for r in REACH_M},
+            "closer_to_other": float((min_other < min_target).mean())}
+
+
 def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy, task_ids: np.ndarray, flat: dict, keys: np.ndarray, *,
                   replan_steps: int, persistent_noise: bool = False):
     """Episodes (N,) on MuJoCo C as `evaluate.rollout_c`, recording what they execute.
@@ -131,7 +148,8 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy, task_ids: np.ndarray, 
     the first ``replan_steps`` actions of each are executed. With ``persistent_noise`` every
     replan of an episode draws the noise of its first one.
     Returns (outcomes: ``evaluate.OUTCOMES`` -> (N,) bool, actions (N, T, 7), live (N, T) bool,
-    disagreement (M, 7): |new - old| averaged over the overlap, one row per live replan after the first).
+    disagreement (M, 7): |new - old| averaged over the overlap, one row per live replan after
+    the first, reach: (min_target (N,), min_other (N,)) closest approaches in metres while live).
     """
     horizon = rpolicy.replan_steps
     if not 1 <= replan_steps <= horizon:
@@ -146,6 +164,10 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy, task_ids: np.ndarray, 
     reached = np.zeros((n, len(evaluate.OUTCOMES)), bool)
     actions, live = np.zeros((n, steps, 7), np.float32), np.zeros((n, steps), bool)
     disagreement, chunk = [], None
+    target = suite.goals[task_ids, 0, 1]  # (N,) the object `moved` scores
+    others = suite.active[task_ids] & suite.movable[None]  # (N, E) movable objects in the scene ...
+    others[np.arange(n), target] = False  # ... but the named one
+    min_target, min_other = np.full(n, np.inf), np.full(n, np.inf)
     for t in range(steps):
         live[:, t] = (t < budgets) & ~reached[:, 0]
         if t % replan_steps == 0:
@@ -159,13 +181,17 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy, task_ids: np.ndarray, 
             chunk = new
         actions[:, t] = chunk[:, t % replan_steps]
         sim.step(actions[:, t])
-        now = np.asarray(outcomes_now(jnp.asarray(sim.privileged()["pos"]), start_pos, tids))
+        priv = sim.privileged()
+        dist = np.linalg.norm(priv["pos"] - priv["eef"][:, None], axis=-1)  # (N, E)
+        min_target = np.where(live[:, t], np.minimum(min_target, dist[np.arange(n), target]), min_target)
+        min_other = np.where(live[:, t], np.minimum(min_other, np.where(others, dist, np.inf).min(axis=1)), min_other)
+        now = np.asarray(outcomes_now(jnp.asarray(priv["pos"]), start_pos, tids))
         reached = evaluate.latch(reached, now, t, budgets)
         if reached[:, 0].all():
             actions, live = actions[:, : t + 1], live[:, : t + 1]
             break
     rows = np.concatenate(disagreement) if disagreement else np.zeros((0, 7), np.float32)
-    return dict(zip(evaluate.OUTCOMES, reached.T)), actions, live, rows
+    return dict(zip(evaluate.OUTCOMES, reached.T)), actions, live, rows, (min_target, min_other)
 
 
 def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: int = 10, seed: int = 42,
@@ -180,7 +206,7 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     rpolicy = evaluate.vla_policy(policy, suite, replan_steps=horizon, num_steps=num_steps, noise_scale=noise_scale)
     task_ids, flat, keys = evaluate.episode_table(suite, episodes_per_task, seed)
     start = time.perf_counter()
-    outcomes, actions, live, disagreement = probe_rollout(suite, rpolicy, task_ids, flat, keys,
+    outcomes, actions, live, disagreement, reach = probe_rollout(suite, rpolicy, task_ids, flat, keys,
                                                           replan_steps=replan_steps,
                                                           persistent_noise=noise == "persistent")
     seconds = time.perf_counter() - start
@@ -197,6 +223,7 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
         "jumps": jump_statistics(actions, live, replan_steps),
         "replan_disagreement": _group_means(disagreement, np.ones(len(disagreement))),
         "replans_compared": int(len(disagreement)),
+        "reach": reach_statistics(*reach),
         "live_steps_per_episode": float(live.sum(axis=1).mean()),
         "seconds": seconds,
     }
@@ -229,7 +256,7 @@ def table(reports: list[dict]) -> str:
         rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
     head = ["policy", "suite", "R", "noise", "runs", "success / moved / raised / other raised",
             "boundary / within jump (transl.)", "(gripper)", "replan disagreement (transl.)", "(gripper)",
-            "gripper switches / episode"]
+            "gripper switches / episode", "reached ≤ 3 cm", "closer to another object"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for (name, r, noise, suite), group in sorted(rows.items()):
         counts = [sum(g["outcomes"][k] for g in group) for k in ("successes", *evaluate.COUNTS[:3])]
@@ -237,8 +264,10 @@ def table(reports: list[dict]) -> str:
         ratio = lambda k: _mean_std(g["jumps"]["ratio"][k] for g in group)  # noqa: E731
         dis = lambda k: _mean_std(g["replan_disagreement"][k] for g in group)  # noqa: E731
         switches = _mean_std(g["jumps"]["gripper_switches_per_episode"] for g in group)
+        reach = lambda f: _mean_std(f(g["reach"]) if "reach" in g else None for g in group)  # noqa: E731
         lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' / '.join(map(str, counts))} of {episodes} "
-                     f"| {ratio('translation')} | {ratio('gripper')} | {dis('translation')} | {dis('gripper')} | {switches} |")
+                     f"| {ratio('translation')} | {ratio('gripper')} | {dis('translation')} | {dis('gripper')} | {switches} "
+                     f"| {reach(lambda r: r['within']['0.03'])} | {reach(lambda r: r['closer_to_other'])} |")
     return "\n".join(lines)
 
 
@@ -298,7 +327,10 @@ def main(argv=None) -> int:
     for g in GROUPS:
         print(f"  {g:11s} jump within {_fmt(j['within'][g])}  at boundary {_fmt(j['boundary'][g])}  "
               f"ratio {_fmt(j['ratio'][g])}  replan disagreement {_fmt(report['replan_disagreement'][g])}")
-    print(f"  gripper switches per episode {j['gripper_switches_per_episode']:.1f}; wrote {path}")
+    reach = report["reach"]
+    print(f"  gripper switches per episode {j['gripper_switches_per_episode']:.1f}; named object reached within "
+          f"3 cm in {100 * reach['within']['0.03']:.0f}% of episodes (median closest {100 * reach['median_m']:.1f} cm), "
+          f"another object approached closer in {100 * reach['closer_to_other']:.0f}%; wrote {path}")
     return 0
 
 

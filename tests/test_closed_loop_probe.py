@@ -38,11 +38,20 @@ def test_gripper_switches_count_crossings_of_the_band_only():
     assert probe.gripper_switches(grip, live).tolist() == [2, 0, 3]
 
 
+def test_reach_statistics_count_closest_approaches():
+    near = np.array([0.01, 0.04, 0.2, 0.03])
+    other = np.array([0.05, 0.02, np.inf, 0.03])  # episode 1 came closer to another object; a tie is not closer
+    stats = probe.reach_statistics(near, other)
+    assert stats["median_m"] == pytest.approx(0.035)
+    assert stats["within"] == {"0.03": 0.5, "0.05": 0.75}
+    assert stats["closer_to_other"] == 0.25
+
+
 def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     """Fresh noise, replanning every 5 steps: the same outcomes as `evaluate.rollout_c` on the
     same episodes (the probe executes the first 5 actions of the whole chunk the evaluator
     would cut to 5), every executed action in [-1, 1]; persistent noise changes the actions."""
-    from driftjax.envs import make_suite
+    from driftjax.envs import cpu_sim, make_suite
     from driftjax.runtime import load_policy
 
     policy = load_policy(tiny_run)
@@ -53,12 +62,19 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     flat = {k: v[keep] for k, v in flat.items()}
     expected, _ = evaluate.rollout_c(suite, evaluate.vla_policy(policy, suite, replan_steps=5), task_ids, flat, keys)
     whole = evaluate.vla_policy(policy, suite, replan_steps=policy.model_config.action_horizon)
-    outcomes, actions, live, disagreement = probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=5)
+    outcomes, actions, live, disagreement, (near, other) = probe.probe_rollout(suite, whole, task_ids, flat, keys,
+                                                                               replan_steps=5)
     for k in evaluate.OUTCOMES:
         np.testing.assert_array_equal(outcomes[k], expected[k], err_msg=k)
     assert np.abs(actions).max() <= 1.0 and live[:, 0].all()
     assert disagreement.shape[1] == 7 and len(disagreement) == live[:, 5::5].sum()
-    _, persistent, _, _ = probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=5,
+    # closest approaches: to the named object (the red cube of these tasks), never further than
+    # where the episode started, and to the other red cube of the scene
+    start = cpu_sim.CBatch(suite, task_ids, flat).privileged()
+    dist0 = np.linalg.norm(start["pos"] - start["eef"][:, None], axis=-1)
+    target = suite.goals[task_ids, 0, 1]
+    assert np.all(near <= dist0[np.arange(3), target] + 0.05) and np.all(near > 0) and np.all(np.isfinite(other))
+    _, persistent, _, _, _ = probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=5,
                                               persistent_noise=True)
     steps = min(actions.shape[1], persistent.shape[1])
     np.testing.assert_array_equal(persistent[:, :5], actions[:, :5])  # the first chunk's noise is the same
