@@ -140,18 +140,19 @@ def reach_statistics(min_target: np.ndarray, min_other: np.ndarray) -> dict:
             "closer_to_other": float((min_other < min_target).mean())}
 
 
-def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy, task_ids: np.ndarray, flat: dict, keys: np.ndarray, *,
-                  replan_steps: int, persistent_noise: bool = False):
+def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.ndarray, flat: dict,
+                  keys: np.ndarray, *, replan_steps: int, persistent_noise: bool = False):
     """Episodes (N,) on MuJoCo C as `evaluate.rollout_c`, recording what they execute.
 
     ``rpolicy`` must return whole chunks (built with ``replan_steps`` = the action horizon H);
     the first ``replan_steps`` actions of each are executed. With ``persistent_noise`` every
-    replan of an episode draws the noise of its first one.
+    replan of an episode draws the noise of its first one. ``rpolicy`` None: the scripted
+    demonstrators (privileged state, one action per step, ``replan_steps`` 1), the reference.
     Returns (outcomes: ``evaluate.OUTCOMES`` -> (N,) bool, actions (N, T, 7), live (N, T) bool,
     disagreement (M, 7): |new - old| averaged over the overlap, one row per live replan after
     the first, reach: (min_target (N,), min_other (N,)) closest approaches in metres while live).
     """
-    horizon = rpolicy.replan_steps
+    horizon = 1 if rpolicy is None else rpolicy.replan_steps
     if not 1 <= replan_steps <= horizon:
         raise ValueError(f"replan_steps={replan_steps} must be within 1..{horizon} (the action horizon)")
     sim = cpu_sim.CBatch(suite, task_ids, flat)
@@ -159,7 +160,10 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy, task_ids: np.ndarray, 
     tids = jnp.asarray(task_ids, jnp.int32)
     start_pos = jnp.asarray(sim.privileged()["pos"])
     outcomes_now = jax.jit(jax.vmap(functools.partial(evaluate.outcomes_from_pos, suite)))
-    render, proprio = cpu_sim.make_renderer(suite), cpu_sim.proprio_fn()
+    if rpolicy is None:
+        es, expert_act = cpu_sim.expert_controller(suite, jax.random.wrap_key_data(jnp.asarray(keys)), task_ids)
+    else:
+        render, proprio = cpu_sim.make_renderer(suite), cpu_sim.proprio_fn()
     n, steps = len(task_ids), int(budgets.max())
     reached = np.zeros((n, len(evaluate.OUTCOMES)), bool)
     actions, live = np.zeros((n, steps, 7), np.float32), np.zeros((n, steps), bool)
@@ -170,7 +174,10 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy, task_ids: np.ndarray, 
     min_target, min_other = np.full(n, np.inf), np.full(n, np.inf)
     for t in range(steps):
         live[:, t] = (t < budgets) & ~reached[:, 0]
-        if t % replan_steps == 0:
+        if rpolicy is None:
+            a, es = expert_act(es, sim.privileged())
+            chunk = np.asarray(a)[:, None]
+        elif t % replan_steps == 0:
             imgs = render(sim)
             obs = {"image": imgs[:, 0], "wrist_image": imgs[:, 1], "state": proprio(sim)}
             new = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, tids, jnp.asarray(keys),
@@ -197,13 +204,21 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy, task_ids: np.ndarray, 
 def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: int = 10, seed: int = 42,
                       replan_steps: int = 5, noise: str = "fresh", num_steps: int | None = None,
                       noise_scale: float = 1.0, use_ema: bool = True) -> dict:
-    """Rolls ``run_dir``'s policy out on one suite and returns the probe's report (see module doc)."""
+    """Rolls ``run_dir``'s policy out on one suite and returns the probe's report (see module
+    doc); ``run_dir`` None: the scripted demonstrators (``replan_steps`` must be 1)."""
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
-    policy = load_policy(run_dir, use_ema=use_ema)
-    suite = make_suite(suite_name, image_size=policy.model_config.image_size)
-    horizon = policy.model_config.action_horizon
-    rpolicy = evaluate.vla_policy(policy, suite, replan_steps=horizon, num_steps=num_steps, noise_scale=noise_scale)
+    if run_dir is None:
+        if (replan_steps, noise, num_steps, noise_scale) != (1, "fresh", None, 1.0):
+            raise ValueError("the scripted demonstrators act every step without noise: replan_steps 1, nothing else")
+        policy, rpolicy, horizon = None, None, 1
+        suite = make_suite(suite_name, image_size=64)  # nothing looks at the cameras
+    else:
+        policy = load_policy(run_dir, use_ema=use_ema)
+        suite = make_suite(suite_name, image_size=policy.model_config.image_size)
+        horizon = policy.model_config.action_horizon
+        rpolicy = evaluate.vla_policy(policy, suite, replan_steps=horizon, num_steps=num_steps,
+                                      noise_scale=noise_scale)
     task_ids, flat, keys = evaluate.episode_table(suite, episodes_per_task, seed)
     start = time.perf_counter()
     outcomes, actions, live, disagreement, reach = probe_rollout(suite, rpolicy, task_ids, flat, keys,
@@ -212,9 +227,11 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     seconds = time.perf_counter() - start
     summary = evaluate.summarize(suite, task_ids, outcomes, seconds)
     return {
-        "benchmark": "closed_loop_probe", "run": str(run_dir), "step": policy.step, "method": policy.method,
-        "geometry": policy.config["drift"]["geometry"] if policy.method == "drift" else None,
-        "num_steps": policy.num_steps_or_default(num_steps), "noise_scale": noise_scale, "use_ema": use_ema,
+        "benchmark": "closed_loop_probe", "run": None if policy is None else str(run_dir),
+        "step": None if policy is None else policy.step, "method": "expert" if policy is None else policy.method,
+        "geometry": policy.config["drift"]["geometry"] if policy is not None and policy.method == "drift" else None,
+        "num_steps": None if policy is None else policy.num_steps_or_default(num_steps), "noise_scale": noise_scale,
+        "use_ema": use_ema,
         "device": jax.devices()[0].device_kind, "backend": "c", "suite": suite_name, "seed": seed,
         "episodes_per_task": episodes_per_task, "replan_steps": replan_steps, "action_horizon": horizon,
         "noise": noise, "episodes": len(task_ids),
@@ -234,7 +251,9 @@ def _fmt(x) -> str:
 
 
 def policy_name(report: dict) -> str:
-    """"flow-10", "drift-pdtd", ...: the method, with the flow steps or drifting geometry."""
+    """"flow-10", "drift-pdtd", "expert", ...: the method, with the flow steps or drifting geometry."""
+    if report["method"] == "expert":
+        return "expert"
     if report["method"] == "drift":
         return f"drift-{report['geometry']}"
     return f"{report['method']}-{report['num_steps']}"
@@ -250,30 +269,37 @@ def _mean_std(values) -> str:
 
 def table(reports: list[dict]) -> str:
     """Markdown, one row per (policy, R, noise): outcomes summed over the reports (seeds),
-    the probe's figures as mean ± sample std over them."""
+    the probe's figures (translation channels; the gripper's switches; reach, where measured)
+    as mean ± sample std over them. A scripted expert acts every step: all its jumps are
+    boundaries'."""
     rows: dict[tuple, list[dict]] = {}
     for r in reports:
         rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
     head = ["policy", "suite", "R", "noise", "runs", "success / moved / raised / other raised",
-            "boundary / within jump (transl.)", "(gripper)", "replan disagreement (transl.)", "(gripper)",
+            "jump within chunks (transl.)", "jump at boundaries (transl.)", "replan disagreement (transl.)",
             "gripper switches / episode", "reached ≤ 3 cm", "closer to another object"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for (name, r, noise, suite), group in sorted(rows.items()):
         counts = [sum(g["outcomes"][k] for g in group) for k in ("successes", *evaluate.COUNTS[:3])]
         episodes = sum(g["episodes"] for g in group)
-        ratio = lambda k: _mean_std(g["jumps"]["ratio"][k] for g in group)  # noqa: E731
-        dis = lambda k: _mean_std(g["replan_disagreement"][k] for g in group)  # noqa: E731
-        switches = _mean_std(g["jumps"]["gripper_switches_per_episode"] for g in group)
-        reach = lambda f: _mean_std(f(g["reach"]) if "reach" in g else None for g in group)  # noqa: E731
+        cells = [
+            _mean_std(g["jumps"]["within"]["translation"] for g in group),
+            _mean_std(g["jumps"]["boundary"]["translation"] for g in group),
+            _mean_std(g["replan_disagreement"]["translation"] for g in group),
+            _mean_std(g["jumps"]["gripper_switches_per_episode"] for g in group),
+            _mean_std(g["reach"]["within"]["0.03"] if "reach" in g else None for g in group),
+            _mean_std(g["reach"]["closer_to_other"] if "reach" in g else None for g in group),
+        ]
         lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' / '.join(map(str, counts))} of {episodes} "
-                     f"| {ratio('translation')} | {ratio('gripper')} | {dis('translation')} | {dis('gripper')} | {switches} "
-                     f"| {reach(lambda r: r['within']['0.03'])} | {reach(lambda r: r['closer_to_other'])} |")
+                     f"| {' | '.join(cells)} |")
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", help="a run directory written by driftjax.train")
+    ap.add_argument("--expert", action="store_true",
+                    help="probe the scripted demonstrators instead (the reference; needs --replan-steps 1)")
     ap.add_argument("--demos", metavar="DATASET",
                     help="instead of probing: the demonstrations' figures (to OUT/closed_loop_demos.json)")
     ap.add_argument("--table", metavar="DIR",
@@ -308,21 +334,23 @@ def main(argv=None) -> int:
               f"{_fmt(w['rotation'])}, gripper {_fmt(w['gripper'])}; gripper switches per episode "
               f"{ref['jumps']['gripper_switches_per_episode']:.2f}; wrote {path}")
         return 0
-    if not (args.checkpoint and args.out):
-        ap.error("--checkpoint and --out are required (or --demos DATASET, or --table DIR)")
+    if not ((args.checkpoint or args.expert) and args.out) or (args.checkpoint and args.expert):
+        ap.error("--checkpoint or --expert, and --out, are required (or --demos DATASET, or --table DIR)")
+    if args.expert and args.replan_steps != 1:
+        ap.error("--expert acts every step: pass --replan-steps 1")
     if args.replan_steps < 1:
         ap.error(f"--replan-steps must be >= 1, got {args.replan_steps}")
     if not args.noise_scale >= 0:
         ap.error(f"--noise-scale must be >= 0, got {args.noise_scale}")
     out = output_dir(args.out, "closed_loop_*.json")
     enable_compilation_cache()
-    report = closed_loop_probe(args.checkpoint, suite_name=args.suite, episodes_per_task=args.episodes_per_task,
-                               seed=args.seed, replan_steps=args.replan_steps, noise=args.noise,
+    report = closed_loop_probe(None if args.expert else args.checkpoint, suite_name=args.suite,
+                               episodes_per_task=args.episodes_per_task, seed=args.seed, replan_steps=args.replan_steps, noise=args.noise,
                                num_steps=args.num_steps, noise_scale=args.noise_scale, use_ema=not args.no_ema)
     path = out / f"closed_loop_r{args.replan_steps}_{args.noise}_seed{args.seed}.json"
     path.write_text(json.dumps(report, indent=2))
     o, j = report["outcomes"], report["jumps"]
-    print(f"{report['method']} ({report['num_steps']} steps), {args.suite}, R = {args.replan_steps}, {args.noise} noise: "
+    print(f"{policy_name(report)}, {args.suite}, R = {args.replan_steps}, {args.noise} noise: "
           f"{o['successes']}/{report['episodes']} success, {o['moved']} moved, {o['raised']} raised")
     for g in GROUPS:
         print(f"  {g:11s} jump within {_fmt(j['within'][g])}  at boundary {_fmt(j['boundary'][g])}  "

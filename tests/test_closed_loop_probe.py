@@ -2,6 +2,7 @@
 against the evaluator's on the same episodes."""
 
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -100,6 +101,27 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
         probe.main(["--table", str(tmp_path / "empty")])
 
 
+def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_object():
+    from driftjax.envs import make_suite
+
+    suite = make_suite("goal", image_size=32)
+    task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=5)
+    keep = np.array([0, 3, 7])  # a place on the plate, a stack and a push
+    task_ids, keys = task_ids[keep], keys[keep]
+    flat = {k: v[keep] for k, v in flat.items()}
+    expected, _ = evaluate.rollout_c(suite, None, task_ids, flat, keys, expert=True)
+    outcomes, actions, live, disagreement, (near, other) = probe.probe_rollout(suite, None, task_ids, flat, keys,
+                                                                               replan_steps=1)
+    for k in evaluate.OUTCOMES:
+        np.testing.assert_array_equal(outcomes[k], expected[k], err_msg=k)
+    assert outcomes["success"].all() and len(disagreement) == 0
+    assert np.all(near < 0.03) and np.all(near < other)
+    with pytest.raises(ValueError, match="within 1..1"):
+        probe.probe_rollout(suite, None, task_ids, flat, keys, replan_steps=5)
+    with pytest.raises(ValueError, match="replan_steps 1"):
+        probe.closed_loop_probe(None, replan_steps=5)
+
+
 def test_the_demonstrations_reference_never_jumps_across_episodes(tmp_path):
     from driftjax.data.lerobot import LeRobotDataset
     from driftjax.data.synthetic import write_synthetic_dataset
@@ -114,3 +136,27 @@ def test_the_demonstrations_reference_never_jumps_across_episodes(tmp_path):
     assert ref["jumps"]["within"]["gripper"] == pytest.approx(jumps[:, 6].mean())
     switches = [probe.gripper_switches(e[None, :, 6], np.ones((1, len(e)), bool))[0] for e in episodes]
     assert ref["jumps"]["gripper_switches_per_episode"] == pytest.approx(np.mean(switches))
+
+
+SHIPPED = pathlib.Path(__file__).resolve().parents[1] / "docs" / "results" / "closed_loop_goal"
+
+
+def test_the_shipped_table_is_the_shipped_reports_and_the_evaluators_episodes():
+    """docs/results/closed_loop_goal: closed_loop.md is what --table makes of the reports
+    beside it, and each replan-5 fresh-noise report of a drifting run scores what that run's
+    learning curve (`docs/results/cpu_16k_goal/`) scored at the same step on the same episodes."""
+    reports = {p: json.loads(p.read_text()) for p in sorted(SHIPPED.rglob("closed_loop_*.json"))
+               if p.name != "closed_loop_demos.json"}
+    assert reports
+    assert (SHIPPED / "closed_loop.md").read_text() == probe.table(list(reports.values())) + "\n"
+    checked = 0
+    for path, r in reports.items():
+        if r["method"] != "drift" or (r["replan_steps"], r["noise"]) != (5, "fresh"):
+            continue
+        curve = SHIPPED.parent / "cpu_16k_goal" / f"curve_drift_{r['geometry']}_g8_s{r['run'][-2:]}.json"
+        point = next(p for p in json.loads(curve.read_text())["points"] if p["step"] == r["step"])
+        goal = point["suites"]["goal"]
+        assert [r["outcomes"][k] for k in ("successes", "moved", "raised", "other_raised")] == \
+            [goal[k] for k in ("successes", "moved", "raised", "other_raised")], path
+        checked += 1
+    assert checked == 9  # three geometries x three seeds
