@@ -39,6 +39,7 @@ import json
 import pathlib
 import sys
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -140,17 +141,36 @@ def reach_statistics(min_target: np.ndarray, min_other: np.ndarray) -> dict:
             "closer_to_other": float((min_other < min_target).mean())}
 
 
+# Episode-time bins (control steps) of the closed-loop instruction swap: the first chunk, drawn
+# in a state like the demonstrations' first, and later ones, in states of the policy's making.
+SWAP_BINS = ((0, 1), (1, 50), (50, 150), (150, 10**9))
+
+
+class ProbeRollout(NamedTuple):
+    """What `probe_rollout` records (N episodes, T steps, M compared replans)."""
+
+    outcomes: dict  # evaluate.OUTCOMES -> (N,) bool, as the evaluator's
+    actions: np.ndarray  # (N, T, 7) executed
+    live: np.ndarray  # (N, T) bool, steps each episode was still running
+    disagreement: np.ndarray  # (M, 7) |new - old chunk| over their overlap, per live replan after the first
+    min_target: np.ndarray  # (N,) closest approach to the named object while live, metres
+    min_other: np.ndarray  # (N,) ... to any other movable object (inf if none)
+    swap: list  # (t, (L, 7) |chunk - chunk with another task's instruction|) per replan, live envs only
+
+
 def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.ndarray, flat: dict,
-                  keys: np.ndarray, *, replan_steps: int, persistent_noise: bool = False):
+                  keys: np.ndarray, *, replan_steps: int, persistent_noise: bool = False,
+                  swap_instruction: bool = False) -> ProbeRollout:
     """Episodes (N,) on MuJoCo C as `evaluate.rollout_c`, recording what they execute.
 
     ``rpolicy`` must return whole chunks (built with ``replan_steps`` = the action horizon H);
     the first ``replan_steps`` actions of each are executed. With ``persistent_noise`` every
-    replan of an episode draws the noise of its first one. ``rpolicy`` None: the scripted
-    demonstrators (privileged state, one action per step, ``replan_steps`` 1), the reference.
-    Returns (outcomes: ``evaluate.OUTCOMES`` -> (N,) bool, actions (N, T, 7), live (N, T) bool,
-    disagreement (M, 7): |new - old| averaged over the overlap, one row per live replan after
-    the first, reach: (min_target (N,), min_other (N,)) closest approaches in metres while live).
+    replan of an episode draws the noise of its first one. With ``swap_instruction`` every
+    replan also samples, from the same observation and noise, the chunk for another task's
+    instruction (tasks in turn, never the episode's own) and records how far it lies from the
+    executed one, averaged over the chunk; the episode still runs on its own chunks.
+    ``rpolicy`` None: the scripted demonstrators (privileged state, one action per step,
+    ``replan_steps`` 1), the reference.
     """
     horizon = 1 if rpolicy is None else rpolicy.replan_steps
     if not 1 <= replan_steps <= horizon:
@@ -167,7 +187,9 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
     n, steps = len(task_ids), int(budgets.max())
     reached = np.zeros((n, len(evaluate.OUTCOMES)), bool)
     actions, live = np.zeros((n, steps, 7), np.float32), np.zeros((n, steps), bool)
-    disagreement, chunk = [], None
+    if swap_instruction and rpolicy is None:
+        raise ValueError("swap_instruction needs a trained policy: the scripted demonstrators read no instruction")
+    disagreement, swap, chunk = [], [], None
     target = suite.goals[task_ids, 0, 1]  # (N,) the object `moved` scores
     others = suite.active[task_ids] & suite.movable[None]  # (N, E) movable objects in the scene ...
     others[np.arange(n), target] = False  # ... but the named one
@@ -180,8 +202,12 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
         elif t % replan_steps == 0:
             imgs = render(sim)
             obs = {"image": imgs[:, 0], "wrist_image": imgs[:, 1], "state": proprio(sim)}
-            new = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, tids, jnp.asarray(keys),
-                                                    0 if persistent_noise else t))
+            noise_t = 0 if persistent_noise else t
+            new = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, tids, jnp.asarray(keys), noise_t))
+            if swap_instruction and live[:, t].any():
+                partner = (tids + 1 + (t // replan_steps) % (len(suite.tasks) - 1)) % len(suite.tasks)
+                swapped = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, partner, jnp.asarray(keys), noise_t))
+                swap.append((t, np.abs(new - swapped).mean(axis=1)[live[:, t]]))
             if chunk is not None and replan_steps < horizon and live[:, t].any():
                 overlap = np.abs(new[:, : horizon - replan_steps] - chunk[:, replan_steps:]).mean(axis=1)
                 disagreement.append(overlap[live[:, t]])
@@ -198,12 +224,24 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
             actions, live = actions[:, : t + 1], live[:, : t + 1]
             break
     rows = np.concatenate(disagreement) if disagreement else np.zeros((0, 7), np.float32)
-    return dict(zip(evaluate.OUTCOMES, reached.T)), actions, live, rows, (min_target, min_other)
+    return ProbeRollout(dict(zip(evaluate.OUTCOMES, reached.T)), actions, live, rows, min_target, min_other, swap)
+
+
+def swap_statistics(swap: list) -> dict:
+    """`ProbeRollout.swap` -> per ``SWAP_BINS`` bin ("t0-t1"): per group the mean
+    |chunk - swapped chunk| (action units: the [-1, 1] commands) and the number of chunks compared."""
+    out = {}
+    for lo, hi in SWAP_BINS:
+        rows = [r for t, r in swap if lo <= t < hi]
+        rows = np.concatenate(rows) if rows else np.zeros((0, 7))
+        out[f"{lo}-{hi}" if hi < 10**9 else f"{lo}-"] = {"chunks": int(len(rows)),
+                                                         **_group_means(rows, np.ones(len(rows)))}
+    return out
 
 
 def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: int = 10, seed: int = 42,
                       replan_steps: int = 5, noise: str = "fresh", num_steps: int | None = None,
-                      noise_scale: float = 1.0, use_ema: bool = True) -> dict:
+                      noise_scale: float = 1.0, use_ema: bool = True, swap_instruction: bool = False) -> dict:
     """Rolls ``run_dir``'s policy out on one suite and returns the probe's report (see module
     doc); ``run_dir`` None: the scripted demonstrators (``replan_steps`` must be 1)."""
     if noise not in NOISE_MODES:
@@ -221,11 +259,10 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
                                       noise_scale=noise_scale)
     task_ids, flat, keys = evaluate.episode_table(suite, episodes_per_task, seed)
     start = time.perf_counter()
-    outcomes, actions, live, disagreement, reach = probe_rollout(suite, rpolicy, task_ids, flat, keys,
-                                                          replan_steps=replan_steps,
-                                                          persistent_noise=noise == "persistent")
+    rec = probe_rollout(suite, rpolicy, task_ids, flat, keys, replan_steps=replan_steps,
+                        persistent_noise=noise == "persistent", swap_instruction=swap_instruction)
     seconds = time.perf_counter() - start
-    summary = evaluate.summarize(suite, task_ids, outcomes, seconds)
+    summary = evaluate.summarize(suite, task_ids, rec.outcomes, seconds)
     return {
         "benchmark": "closed_loop_probe", "run": None if policy is None else str(run_dir),
         "step": None if policy is None else policy.step, "method": "expert" if policy is None else policy.method,
@@ -237,11 +274,12 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
         "noise": noise, "episodes": len(task_ids),
         "outcomes": {"successes": summary["successes"], **{k: summary[k] for k in evaluate.COUNTS}},
         "per_task": [{k: t[k] for k in ("task", "successes", *evaluate.COUNTS)} for t in summary["tasks"]],
-        "jumps": jump_statistics(actions, live, replan_steps),
-        "replan_disagreement": _group_means(disagreement, np.ones(len(disagreement))),
-        "replans_compared": int(len(disagreement)),
-        "reach": reach_statistics(*reach),
-        "live_steps_per_episode": float(live.sum(axis=1).mean()),
+        "jumps": jump_statistics(rec.actions, rec.live, replan_steps),
+        "replan_disagreement": _group_means(rec.disagreement, np.ones(len(rec.disagreement))),
+        "replans_compared": int(len(rec.disagreement)),
+        "reach": reach_statistics(rec.min_target, rec.min_other),
+        **({"instruction_swap": swap_statistics(rec.swap)} if swap_instruction else {}),
+        "live_steps_per_episode": float(rec.live.sum(axis=1).mean()),
         "seconds": seconds,
     }
 
@@ -271,9 +309,12 @@ def table(reports: list[dict]) -> str:
     """Markdown, one row per (policy, R, noise): outcomes summed over the reports (seeds),
     the probe's figures (translation channels; the gripper's switches; reach, where measured)
     as mean ± sample std over them. A scripted expert acts every step: all its jumps are
-    boundaries'."""
+    boundaries'. Reports with the instruction swap are `swap_table`'s (their episodes are
+    the same as without it)."""
     rows: dict[tuple, list[dict]] = {}
     for r in reports:
+        if "instruction_swap" in r:
+            continue
         rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
     head = ["policy", "suite", "R", "noise", "runs", "success / moved / raised / other raised",
             "jump within chunks (transl.)", "jump at boundaries (transl.)", "replan disagreement (transl.)",
@@ -295,6 +336,34 @@ def table(reports: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def swap_table(reports: list[dict]) -> str:
+    """Markdown, one row per policy of the reports with the instruction swap: mean |chunk -
+    swapped chunk| on the translation channels per episode-time bin, mean ± sample std over
+    the reports (seeds), and the later bins relative to the first chunk's."""
+    rows: dict[tuple, list[dict]] = {}
+    for r in reports:
+        if "instruction_swap" in r:
+            rows.setdefault((policy_name(r), r["suite"], r["replan_steps"], r["noise"]), []).append(r)
+    bins = [f"{lo}-{hi}" if hi < 10**9 else f"{lo}-" for lo, hi in SWAP_BINS]
+    head = ["policy", "suite", "R", "noise", "runs", *(f"steps {b}" for b in bins), *(f"{b} / first" for b in bins[1:])]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for (name, suite, r, noise), group in sorted(rows.items()):
+        value = lambda g, b: g["instruction_swap"][b]["translation"]  # noqa: E731
+        cells = [_mean_std(value(g, b) for g in group) for b in bins]
+        cells += [_mean_std(value(g, b) / value(g, bins[0]) if value(g, b) is not None and value(g, bins[0]) else None
+                            for g in group) for b in bins[1:]]
+        lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' | '.join(cells)} |")
+    return "\n".join(lines)
+
+
+def report_tables(reports: list[dict]) -> str:
+    """What ``--table`` writes: `table`, then `swap_table` if any report has the swap."""
+    text = table(reports)
+    if any("instruction_swap" in r for r in reports):
+        text += "\n\nInstruction swap in closed loop:\n\n" + swap_table(reports)
+    return text
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", help="a run directory written by driftjax.train")
@@ -312,6 +381,8 @@ def main(argv=None) -> int:
                     help="fresh: new noise at every replan (as driftjax.evaluate); persistent: each episode's first noise")
     ap.add_argument("--num-steps", type=int, default=None, help="flow integration steps (default: the method's)")
     ap.add_argument("--noise-scale", type=float, default=1.0)
+    ap.add_argument("--swap-instruction", action="store_true",
+                    help="also sample each chunk with another task's instruction and record how far it moves")
     ap.add_argument("--no-ema", action="store_true")
     ap.add_argument("--out", help="folder for closed_loop_r<R>_<noise>_seed<S>.json")
     args = ap.parse_args(argv)
@@ -319,7 +390,7 @@ def main(argv=None) -> int:
         paths = [p for p in sorted(pathlib.Path(args.table).rglob("closed_loop_*.json")) if p.name != "closed_loop_demos.json"]
         if not paths:
             ap.error(f"--table {args.table}: no closed_loop_*.json reports under it")
-        text = table([json.loads(p.read_text()) for p in paths])
+        text = report_tables([json.loads(p.read_text()) for p in paths])
         (pathlib.Path(args.table) / "closed_loop.md").write_text(text + "\n")
         print(text)
         return 0
@@ -338,6 +409,8 @@ def main(argv=None) -> int:
         ap.error("--checkpoint or --expert, and --out, are required (or --demos DATASET, or --table DIR)")
     if args.expert and args.replan_steps != 1:
         ap.error("--expert acts every step: pass --replan-steps 1")
+    if args.expert and args.swap_instruction:
+        ap.error("--swap-instruction needs a checkpoint: the scripted demonstrators read no instruction")
     if args.replan_steps < 1:
         ap.error(f"--replan-steps must be >= 1, got {args.replan_steps}")
     if not args.noise_scale >= 0:
@@ -346,8 +419,10 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     report = closed_loop_probe(None if args.expert else args.checkpoint, suite_name=args.suite,
                                episodes_per_task=args.episodes_per_task, seed=args.seed, replan_steps=args.replan_steps, noise=args.noise,
-                               num_steps=args.num_steps, noise_scale=args.noise_scale, use_ema=not args.no_ema)
-    path = out / f"closed_loop_r{args.replan_steps}_{args.noise}_seed{args.seed}.json"
+                               num_steps=args.num_steps, noise_scale=args.noise_scale, use_ema=not args.no_ema,
+                               swap_instruction=args.swap_instruction)
+    swap = "_swap" if args.swap_instruction else ""
+    path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}_seed{args.seed}.json"
     path.write_text(json.dumps(report, indent=2))
     o, j = report["outcomes"], report["jumps"]
     print(f"{policy_name(report)}, {args.suite}, R = {args.replan_steps}, {args.noise} noise: "

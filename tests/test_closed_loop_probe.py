@@ -63,8 +63,8 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     flat = {k: v[keep] for k, v in flat.items()}
     expected, _ = evaluate.rollout_c(suite, evaluate.vla_policy(policy, suite, replan_steps=5), task_ids, flat, keys)
     whole = evaluate.vla_policy(policy, suite, replan_steps=policy.model_config.action_horizon)
-    outcomes, actions, live, disagreement, (near, other) = probe.probe_rollout(suite, whole, task_ids, flat, keys,
-                                                                               replan_steps=5)
+    rec = probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=5, swap_instruction=True)
+    outcomes, actions, live, disagreement, near, other = rec[:6]
     for k in evaluate.OUTCOMES:
         np.testing.assert_array_equal(outcomes[k], expected[k], err_msg=k)
     assert np.abs(actions).max() <= 1.0 and live[:, 0].all()
@@ -75,8 +75,14 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     dist0 = np.linalg.norm(start["pos"] - start["eef"][:, None], axis=-1)
     target = suite.goals[task_ids, 0, 1]
     assert np.all(near <= dist0[np.arange(3), target] + 0.05) and np.all(near > 0) and np.all(np.isfinite(other))
-    _, persistent, _, _, _ = probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=5,
-                                              persistent_noise=True)
+    # the swap samples every replan of the live episodes with another task's instruction, and
+    # leaves what runs alone (the outcomes above are the evaluator's)
+    assert [t for t, _ in rec.swap] == list(range(0, actions.shape[1], 5))
+    assert sum(len(rows) for _, rows in rec.swap) == live[:, ::5].sum() and all(r.shape[1] == 7 for _, r in rec.swap)
+    stats = probe.swap_statistics(rec.swap)
+    assert stats["0-1"]["chunks"] == 3 and stats["0-1"]["translation"] > 0
+    persistent = probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=5,
+                                     persistent_noise=True).actions
     steps = min(actions.shape[1], persistent.shape[1])
     np.testing.assert_array_equal(persistent[:, :5], actions[:, :5])  # the first chunk's noise is the same
     assert not np.allclose(persistent[:, 5:steps], actions[:, 5:steps])
@@ -110,8 +116,8 @@ def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_o
     task_ids, keys = task_ids[keep], keys[keep]
     flat = {k: v[keep] for k, v in flat.items()}
     expected, _ = evaluate.rollout_c(suite, None, task_ids, flat, keys, expert=True)
-    outcomes, actions, live, disagreement, (near, other) = probe.probe_rollout(suite, None, task_ids, flat, keys,
-                                                                               replan_steps=1)
+    outcomes, actions, live, disagreement, near, other, _ = probe.probe_rollout(suite, None, task_ids, flat, keys,
+                                                                                 replan_steps=1)
     for k in evaluate.OUTCOMES:
         np.testing.assert_array_equal(outcomes[k], expected[k], err_msg=k)
     assert outcomes["success"].all() and len(disagreement) == 0
@@ -120,6 +126,8 @@ def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_o
         probe.probe_rollout(suite, None, task_ids, flat, keys, replan_steps=5)
     with pytest.raises(ValueError, match="replan_steps 1"):
         probe.closed_loop_probe(None, replan_steps=5)
+    with pytest.raises(ValueError, match="read no instruction"):
+        probe.probe_rollout(suite, None, task_ids, flat, keys, replan_steps=1, swap_instruction=True)
 
 
 def test_the_demonstrations_reference_never_jumps_across_episodes(tmp_path):
@@ -143,13 +151,14 @@ SHIPPED = pathlib.Path(__file__).resolve().parents[1] / "docs" / "results" / "cl
 
 def test_the_shipped_table_is_the_shipped_reports_and_the_evaluators_episodes():
     """docs/results/closed_loop_goal: closed_loop.md is what --table makes of the reports
-    beside it, and each replan-5 fresh-noise report of a drifting run scores what that run's
-    learning curve (`docs/results/cpu_16k_goal/`) scored at the same step on the same episodes."""
+    beside it, and each replan-5 fresh-noise report of a drifting run (with the instruction
+    swap or without) scores what that run's learning curve (`docs/results/cpu_16k_goal/`)
+    scored at the same step on the same episodes."""
     reports = {p: json.loads(p.read_text()) for p in sorted(SHIPPED.rglob("closed_loop_*.json"))
                if p.name != "closed_loop_demos.json"}
     assert reports
-    assert (SHIPPED / "closed_loop.md").read_text() == probe.table(list(reports.values())) + "\n"
-    checked = 0
+    assert (SHIPPED / "closed_loop.md").read_text() == probe.report_tables(list(reports.values())) + "\n"
+    checked = set()
     for path, r in reports.items():
         if r["method"] != "drift" or (r["replan_steps"], r["noise"]) != (5, "fresh"):
             continue
@@ -158,5 +167,5 @@ def test_the_shipped_table_is_the_shipped_reports_and_the_evaluators_episodes():
         goal = point["suites"]["goal"]
         assert [r["outcomes"][k] for k in ("successes", "moved", "raised", "other_raised")] == \
             [goal[k] for k in ("successes", "moved", "raised", "other_raised")], path
-        checked += 1
-    assert checked == 9  # three geometries x three seeds
+        checked.add((r["geometry"], r["run"]))
+    assert len(checked) == 9  # three geometries x three seeds
