@@ -1,4 +1,4 @@
-"""What a chunked policy does between its chunks, in closed loop (MuJoCo C physics).
+"""What a chunked policy does in closed loop that offline diagnostics cannot see (MuJoCo C physics).
 
 The offline chunk diagnostics (`chunk_diagnostics.py`) score one chunk at a time against the
 demonstrations. A chunked policy is executed differently: every R control steps it samples a
@@ -16,18 +16,23 @@ what only the closed loop shows:
   per episode: tells a policy that never gets to the object from one that gets there and
   fails to take it, or goes for the wrong one;
 * **gripper switches**: how often per episode the executed gripper command crosses from
-  open (below -0.5) to closed (above +0.5) or back; wavering inside the band does not count.
+  open (below -0.5) to closed (above +0.5) or back; wavering inside the band does not count;
+* **instruction swap** (``--swap-instruction``): each chunk sampled again from the same
+  frames, state and noise with another task's instruction, and how far it lies from the
+  executed one, by episode time (the first chunk, drawn where the demonstrations start, and
+  later ones, in states of the policy's making).
 
 Two interventions test what those numbers suggest: ``--replan-steps`` (execute more or less
 of each chunk) and ``--noise persistent`` (every replan of an episode starts from the same
 noise, so a one-step generator keeps its sampled mode instead of drawing a new one).
 
     python benchmarks/closed_loop_probe.py --checkpoint RUN --suite goal --episodes-per-task 10 \
-        --seed 42 [--replan-steps 5] [--noise fresh|persistent] [--num-steps K] --out OUT
+        --seed 42 [--replan-steps 5] [--noise fresh|persistent] [--swap-instruction] [--num-steps K] --out OUT
 
-Writes ``OUT/closed_loop_r<R>_<noise>_seed<S>.json`` and prints a summary;
-``--demos DATASET --out OUT`` measures a dataset's demonstrations the same way (the reference),
-``--table DIR`` tabulates every probe report under DIR (seeds pooled). Only the C backend:
+Writes ``OUT/closed_loop_r<R>_<noise>[_swap]_seed<S>.json`` and prints a summary. The
+references: ``--expert --replan-steps 1`` probes the scripted demonstrators on the same
+episodes, ``--demos DATASET`` measures a dataset's demonstrations (jumps and gripper
+switches). ``--table DIR`` tabulates every probe report under DIR (seeds pooled). Only the C backend:
 the probe records every executed action, which the MJX rollout keeps on the device.
 """
 
