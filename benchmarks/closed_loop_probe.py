@@ -149,6 +149,7 @@ def reach_statistics(min_target: np.ndarray, min_other: np.ndarray) -> dict:
 # Episode-time bins (control steps) of the closed-loop instruction swap: the first chunk, drawn
 # in a state like the demonstrations' first, and later ones, in states of the policy's making.
 SWAP_BINS = ((0, 1), (1, 50), (50, 150), (150, 10**9))
+SWAP_BIN_LABELS = tuple(f"{lo}-{hi}" if hi < 10**9 else f"{lo}-" for lo, hi in SWAP_BINS)  # report keys
 
 
 class ProbeRollout(NamedTuple):
@@ -180,6 +181,8 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
     horizon = 1 if rpolicy is None else rpolicy.replan_steps
     if not 1 <= replan_steps <= horizon:
         raise ValueError(f"replan_steps={replan_steps} must be within 1..{horizon} (the action horizon)")
+    if swap_instruction and rpolicy is None:
+        raise ValueError("swap_instruction needs a trained policy: the scripted demonstrators read no instruction")
     sim = cpu_sim.CBatch(suite, task_ids, flat)
     budgets = np.asarray([suite.tasks[t].max_steps for t in task_ids])
     tids = jnp.asarray(task_ids, jnp.int32)
@@ -192,8 +195,7 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
     n, steps = len(task_ids), int(budgets.max())
     reached = np.zeros((n, len(evaluate.OUTCOMES)), bool)
     actions, live = np.zeros((n, steps, 7), np.float32), np.zeros((n, steps), bool)
-    if swap_instruction and rpolicy is None:
-        raise ValueError("swap_instruction needs a trained policy: the scripted demonstrators read no instruction")
+    device_keys = jnp.asarray(keys)
     disagreement, swap, chunk = [], [], None
     target = suite.goals[task_ids, 0, 1]  # (N,) the object `moved` scores
     others = suite.active[task_ids] & suite.movable[None]  # (N, E) movable objects in the scene ...
@@ -208,10 +210,10 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
             imgs = render(sim)
             obs = {"image": imgs[:, 0], "wrist_image": imgs[:, 1], "state": proprio(sim)}
             noise_t = 0 if persistent_noise else t
-            new = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, tids, jnp.asarray(keys), noise_t))
+            new = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, tids, device_keys, noise_t))
             if swap_instruction and live[:, t].any():
                 partner = (tids + 1 + (t // replan_steps) % (len(suite.tasks) - 1)) % len(suite.tasks)
-                swapped = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, partner, jnp.asarray(keys), noise_t))
+                swapped = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, partner, device_keys, noise_t))
                 swap.append((t, np.abs(new - swapped).mean(axis=1)[live[:, t]]))
             if chunk is not None and replan_steps < horizon and live[:, t].any():
                 overlap = np.abs(new[:, : horizon - replan_steps] - chunk[:, replan_steps:]).mean(axis=1)
@@ -236,11 +238,10 @@ def swap_statistics(swap: list) -> dict:
     """`ProbeRollout.swap` -> per ``SWAP_BINS`` bin ("t0-t1"): per group the mean
     |chunk - swapped chunk| (action units: the [-1, 1] commands) and the number of chunks compared."""
     out = {}
-    for lo, hi in SWAP_BINS:
+    for (lo, hi), label in zip(SWAP_BINS, SWAP_BIN_LABELS):
         rows = [r for t, r in swap if lo <= t < hi]
         rows = np.concatenate(rows) if rows else np.zeros((0, 7))
-        out[f"{lo}-{hi}" if hi < 10**9 else f"{lo}-"] = {"chunks": int(len(rows)),
-                                                         **_group_means(rows, np.ones(len(rows)))}
+        out[label] = {"chunks": int(len(rows)), **_group_means(rows, np.ones(len(rows)))}
     return out
 
 
@@ -349,7 +350,7 @@ def swap_table(reports: list[dict]) -> str:
     for r in reports:
         if "instruction_swap" in r:
             rows.setdefault((policy_name(r), r["suite"], r["replan_steps"], r["noise"]), []).append(r)
-    bins = [f"{lo}-{hi}" if hi < 10**9 else f"{lo}-" for lo, hi in SWAP_BINS]
+    bins = SWAP_BIN_LABELS
     head = ["policy", "suite", "R", "noise", "runs", *(f"steps {b}" for b in bins), *(f"{b} / first" for b in bins[1:])]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for (name, suite, r, noise), group in sorted(rows.items()):
@@ -423,8 +424,9 @@ def main(argv=None) -> int:
     out = output_dir(args.out, "closed_loop_*.json")
     enable_compilation_cache()
     report = closed_loop_probe(None if args.expert else args.checkpoint, suite_name=args.suite,
-                               episodes_per_task=args.episodes_per_task, seed=args.seed, replan_steps=args.replan_steps, noise=args.noise,
-                               num_steps=args.num_steps, noise_scale=args.noise_scale, use_ema=not args.no_ema,
+                               episodes_per_task=args.episodes_per_task, seed=args.seed,
+                               replan_steps=args.replan_steps, noise=args.noise, num_steps=args.num_steps,
+                               noise_scale=args.noise_scale, use_ema=not args.no_ema,
                                swap_instruction=args.swap_instruction)
     swap = "_swap" if args.swap_instruction else ""
     path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}_seed{args.seed}.json"
