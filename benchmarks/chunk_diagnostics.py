@@ -28,11 +28,19 @@ reports per action channel (normalized units, valid steps only):
 
 ``instruction_swap`` asks whether the policy reads its instruction: each condition is given
 the instruction of another condition with a different one (same images, state and noise),
-and on those conditions it reports per channel ``effect``, mean |sibling mean with the
-swapped instruction - sibling mean with the true one| over ``unconditional`` (0: the
-instruction is ignored), and the sibling-mean error against the demo with the true
-(``error_true``) and the swapped instruction (``error_swapped``). It is null when every
-condition of the batch has the same instruction.
+and on those conditions it reports per channel ``shift``, mean |sibling mean with the
+swapped instruction - sibling mean with the true one| (normalized units), ``effect``, the
+shift over ``unconditional`` (0: the instruction is ignored), and the sibling-mean error
+against the demo with the true (``error_true``) and the swapped instruction
+(``error_swapped``). It is null when every condition of the batch has the same instruction.
+Ratios to ``unconditional`` (``effect``, ``amplitude_ratio``) are null on a channel in which
+the batch's demonstrations do not vary (the gripper on the episodes' first frames).
+
+``--frames START:STOP`` draws the conditions only from frames whose index in their episode
+lies in [START, STOP) (``0:1``: the episodes' first frames, where a rollout's first chunk is
+planned; ``150:``: late frames), so the offline statistics can be set beside the closed-loop
+probe's, which bins by episode time (``closed_loop_probe.py``). Without it the conditions
+are a random batch of all frames.
 
 For flow checkpoints also ``flow_time_profile``: the flow loss on the same batch at fixed
 times t (``mse``), and again with the network fed t = 1 whatever the true t
@@ -41,7 +49,7 @@ Euler steps shrink the noise towards the conditional mean by only (1 - 1/K)^K in
 removing it, while one step (t = 1, where the network is trained most) is unaffected.
 
     python benchmarks/chunk_diagnostics.py --checkpoint RUN [--data DATASET] [--batch 64] [--siblings 16]
-        [--num-steps K] [--dtype float32|bfloat16]
+        [--num-steps K] [--dtype float32|bfloat16] [--frames START:STOP]
 
 Prints a table and writes ``<RUN>/diagnostics/chunk_diagnostics.json`` (or ``--out``).
 """
@@ -66,6 +74,11 @@ def _valid_mean(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(w, x, 0.0).astype(np.float64).sum(axis=(0, 1)) / np.maximum(w.sum(axis=(0, 1)), 1.0)
 
 
+def ratio_to_spread(values: np.ndarray, spread: np.ndarray) -> list[float | None]:
+    """values / spread per channel, None where the demonstrations do not vary (spread ~ 0: undefined)."""
+    return [float(v / u) if u > 1e-9 else None for v, u in zip(np.asarray(values), np.asarray(spread))]
+
+
 def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndarray, dims: int,
                      rng: np.random.Generator) -> dict[str, list[float]]:
     """Per-channel statistics of generated (B, G, H, D) against demo (B, H, D) chunks.
@@ -85,7 +98,6 @@ def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndar
     sibling_mean_error = masked_mean(np.abs(gen.mean(axis=1) - dem))
     sibling_spread = masked_mean(gen.std(axis=1))  # padded steps are 0 for every sibling
     amplitude = masked_mean(np.abs(gen - batch_mean).mean(axis=1))
-    amplitude_ratio = amplitude / np.maximum(unconditional, 1e-12)
     steps = np.maximum(step_mask.sum(axis=1), 1)[:, None]  # (B, 1)
 
     def per_traj_error(cands):  # (B, G, H, D) -> (B, G, D): mean over valid h of |cand - demo|
@@ -100,7 +112,7 @@ def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndar
         "nearest_sibling": nearest_sibling.tolist(),
         "nearest_other_demo": nearest_other.tolist(),
         "sibling_spread": sibling_spread.tolist(),
-        "amplitude_ratio": amplitude_ratio.tolist(),
+        "amplitude_ratio": ratio_to_spread(amplitude, unconditional),
     }
 
 
@@ -126,16 +138,40 @@ def instruction_swap_statistics(generated: np.ndarray, swapped: np.ndarray, demo
     """
     masked_mean = lambda x: _valid_mean(x, step_mask.astype(bool))  # noqa: E731
     true_mean, swapped_mean = generated[..., :dims].mean(axis=1), swapped[..., :dims].mean(axis=1)
-    effect = masked_mean(np.abs(swapped_mean - true_mean)) / np.maximum(np.asarray(unconditional), 1e-12)
+    shift = masked_mean(np.abs(swapped_mean - true_mean))
     return {
         "conditions": int(generated.shape[0]),
-        "effect": effect.tolist(),
+        "effect": ratio_to_spread(shift, unconditional),
+        "shift": shift.tolist(),
         "error_true": masked_mean(np.abs(true_mean - demo[..., :dims])).tolist(),
         "error_swapped": masked_mean(np.abs(swapped_mean - demo[..., :dims])).tolist(),
     }
 
 
 FLOW_TIMES = (0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
+
+
+def parse_frames(text: str) -> tuple[int, int | None]:
+    """"START:STOP" (STOP may be empty: to the episode's end) -> (start, stop); ValueError if malformed."""
+    start, sep, stop = text.partition(":")
+    try:
+        window = (int(start), int(stop) if stop else None)
+    except ValueError:
+        window = None
+    if not sep or window is None or window[0] < 0 or (window[1] is not None and window[1] <= window[0]):
+        raise ValueError(f"frames {text!r}: expected START:STOP with 0 <= START < STOP (e.g. 0:1 or 150:)")
+    return window
+
+
+def rows_in_frames(frame_index: np.ndarray, window: tuple[int, int | None], batch: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """`batch` distinct dataset rows whose frame index (N,) lies in [start, stop), in random order. (batch,) int."""
+    start, stop = window
+    candidates = np.flatnonzero((frame_index >= start) & (frame_index < (np.inf if stop is None else stop)))
+    if candidates.size < batch:
+        raise ValueError(f"only {candidates.size} frames have a frame index in [{start}, {stop if stop is not None else 'end'})"
+                         f"; ask for at most that many conditions (--batch) or widen --frames")
+    return rng.choice(candidates, size=batch, replace=False)
 
 
 def flow_time_profile(params, cfg, obs, actions: jax.Array, coord_mask: jax.Array, key: jax.Array,
@@ -173,7 +209,8 @@ def flow_time_profile(params, cfg, obs, actions: jax.Array, coord_mask: jax.Arra
 
 
 def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, siblings: int, seed: int,
-             num_steps: int | None = None, dtype: str | None = None) -> dict:
+             num_steps: int | None = None, dtype: str | None = None,
+             frames: tuple[int, int | None] | None = None) -> dict:
     from driftjax import inputs, models
     from driftjax.data import DataLoader, LeRobotDataset
     from driftjax.drifting import pdtd_loss
@@ -192,7 +229,11 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
     loader = DataLoader(LeRobotDataset(data), batch_size=batch, horizon=cfg.action_horizon, seed=seed,
                         image_size=cfg.image_size, norm_stats=policy.norm_stats, prefetch=0)
     try:
-        raw = next(iter(loader))
+        if frames is None:
+            raw = next(iter(loader))
+        else:
+            raw = loader.make_batch(rows_in_frames(loader.dataset.frame_index, frames, batch,
+                                                   np.random.default_rng(seed)))
     finally:
         loader.close()
     mb = inputs.model_batch(raw, cfg, policy.tokenizer)
@@ -238,8 +279,13 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
     return {"checkpoint": str(run_dir), "step": policy.step, "method": policy.method,
             "geometry": policy.config["drift"]["geometry"] if policy.method == "drift" else None,
             "num_steps": steps, "dtype": cfg.dtype, "batch": batch, "siblings": siblings, "data": str(data),
+            "frames": None if frames is None else list(frames),
             "temperatures": list(policy.config["drift"]["temperatures"]),
             "channels": list(CHANNELS[:dims]), **stats}
+
+
+def _cell(value: float | None) -> str:
+    return "—" if value is None else f"{value:.3f}"
 
 
 def format_table(result: dict) -> str:
@@ -250,7 +296,7 @@ def format_table(result: dict) -> str:
     weights = lambda w: ", ".join(f"{v:.2g}" for v in w)  # noqa: E731
     for d, name in enumerate(result["channels"]):
         energy = ", ".join(f"{e:.3g}" for e in result["pdtd_energy"][d])
-        lines.append(f"| {name} | " + " | ".join(f"{result[k][d]:.3f}" for k in keys) + f" | {energy} | "
+        lines.append(f"| {name} | " + " | ".join(_cell(result[k][d]) for k in keys) + f" | {energy} | "
                      f"{result['pdtd_demo_distance_ratio'][d]:.2f} | {weights(result['pdtd_demo_weight'][d])} |")
     lines.append(f"| all (one chunk-wise group) |" + " |" * (len(keys) + 1) +
                  f" {result['chunk_demo_distance_ratio'][0]:.2f} | {weights(result['chunk_demo_weight'][0])} |")
@@ -258,8 +304,9 @@ def format_table(result: dict) -> str:
     if swap:
         lines += ["", f"| instruction swapped ({swap['conditions']} conditions) | " + " | ".join(result["channels"]) + " |",
                   "|---" * (len(result["channels"]) + 1) + "|"]
-        lines += [f"| {label} | " + " | ".join(f"{v:.3f}" for v in swap[key]) + " |"
-                  for key, label in (("effect", "effect / unconditional"), ("error_true", "error, true instruction"),
+        lines += [f"| {label} | " + " | ".join(_cell(v) for v in swap[key]) + " |"
+                  for key, label in (("effect", "effect / unconditional"), ("shift", "sibling-mean shift"),
+                                     ("error_true", "error, true instruction"),
                                      ("error_swapped", "error, swapped instruction"))]
     profile = result.get("flow_time_profile")
     if profile:
@@ -280,8 +327,14 @@ def main(argv=None) -> int:
     ap.add_argument("--num-steps", type=int, default=None, help="sampling steps (default: the policy's own)")
     ap.add_argument("--dtype", choices=("float32", "bfloat16"), default=None,
                     help="compute dtype (default: the run's own)")
+    ap.add_argument("--frames", default=None, metavar="START:STOP",
+                    help="draw the conditions from frames with index in [START, STOP) of their episode (default: all)")
     ap.add_argument("--out", default=None, help="output JSON (default RUN/diagnostics/chunk_diagnostics.json)")
     args = ap.parse_args(argv)
+    try:
+        frames = None if args.frames is None else parse_frames(args.frames)
+    except ValueError as e:
+        ap.error(str(e))
     if args.batch < 2 or args.siblings < 1:
         ap.error("--batch must be >= 2 and --siblings >= 1")
     if args.num_steps is not None and args.num_steps < 1:
@@ -294,11 +347,12 @@ def main(argv=None) -> int:
     if out.is_dir():  # fail now, not after the diagnosis
         ap.error(f"--out {out}: is a directory; name the JSON file to write")
     result = diagnose(run, pathlib.Path(args.data) if args.data else None, args.batch, args.siblings, args.seed,
-                      num_steps=args.num_steps, dtype=args.dtype)
+                      num_steps=args.num_steps, dtype=args.dtype, frames=frames)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
+    where = "" if frames is None else f", frames {args.frames}"
     print(f"{result['method']} {result['geometry'] or ''} step {result['step']}, {result['num_steps']} step(s), "
-          f"{result['dtype']} ({args.batch} conditions x {args.siblings} siblings, normalized units)")
+          f"{result['dtype']} ({args.batch} conditions x {args.siblings} siblings{where}, normalized units)")
     print(format_table(result))
     print(f"wrote {out}")
     return 0

@@ -121,3 +121,59 @@ def test_an_out_that_is_a_directory_fails_before_the_diagnosis(tmp_path, monkeyp
     monkeypatch.setattr(cd, "diagnose", lambda *a, **k: pytest.fail("diagnosed despite a bad --out"))
     with pytest.raises(SystemExit):
         cd.main(["--checkpoint", "run", "--out", str(tmp_path)])
+
+
+def test_frames_parse_as_a_half_open_window_and_malformed_ones_fail():
+    assert cd.parse_frames("0:1") == (0, 1)
+    assert cd.parse_frames("150:") == (150, None)
+    for bad in ("5", "3:3", "4:2", "-1:2", "a:b", ":"):
+        with pytest.raises(ValueError, match="START:STOP"):
+            cd.parse_frames(bad)
+
+
+def test_rows_in_frames_come_only_from_the_window_and_never_repeat():
+    frame_index = np.concatenate([np.arange(n) for n in (40, 60, 200, 90)])  # four episodes
+    rng = np.random.default_rng(0)
+    first = cd.rows_in_frames(frame_index, (0, 1), 4, rng)
+    assert sorted(frame_index[first]) == [0, 0, 0, 0] and len(set(first)) == 4
+    late = cd.rows_in_frames(frame_index, (150, None), 30, rng)
+    assert (frame_index[late] >= 150).all() and len(set(late)) == 30
+    middle = cd.rows_in_frames(frame_index, (1, 50), 100, rng)
+    assert ((frame_index[middle] >= 1) & (frame_index[middle] < 50)).all()
+    with pytest.raises(ValueError, match="only 4 frames"):
+        cd.rows_in_frames(frame_index, (0, 1), 5, rng)
+
+
+def test_a_frame_window_restricts_the_diagnosed_conditions(tiny_run, monkeypatch):
+    from driftjax.data.loader import DataLoader
+
+    seen = []
+    make_batch = DataLoader.make_batch
+
+    def recording(self, rows):
+        batch = make_batch(self, rows)
+        seen.append(batch["frame_index"])
+        return batch
+
+    monkeypatch.setattr(DataLoader, "make_batch", recording)
+    result = cd.diagnose(tiny_run, None, batch=4, siblings=2, seed=0, frames=(0, 1))
+    assert result["frames"] == [0, 1] and result["batch"] == 4
+    assert len(seen) == 1 and (seen[0] == 0).all() and len(seen[0]) == 4  # the four episodes' first frames
+    with pytest.raises(ValueError, match="only 4 frames"):
+        cd.diagnose(tiny_run, None, batch=5, siblings=2, seed=0, frames=(0, 1))
+
+
+def test_ratios_are_undefined_on_a_channel_the_demonstrations_hold_still():
+    rng = np.random.default_rng(3)
+    demo = _demo(rng)
+    demo[..., 3] = 0.25  # e.g. the gripper on the episodes' first frames
+    mask = np.ones(demo.shape[:2], bool)
+    gen = np.repeat(demo[:, None], 4, axis=1) + 0.1 * rng.normal(size=(32, 4, 10, 4))
+    s = cd.chunk_statistics(gen, demo, mask, 4, rng)
+    assert s["amplitude_ratio"][3] is None and all(r > 0 for r in s["amplitude_ratio"][:3])
+    swap = cd.instruction_swap_statistics(gen, gen[::-1], demo, mask, 4, s["unconditional"])
+    assert swap["effect"][3] is None and swap["shift"][3] > 0  # the shift itself is still measured
+    assert "—" in cd.format_table({"channels": list("abcd"), **s, "pdtd_energy": [[0.0]] * 4,
+                                   "pdtd_demo_distance_ratio": [1.0] * 4, "pdtd_demo_weight": [[0.5]] * 4,
+                                   "chunk_demo_distance_ratio": [1.0], "chunk_demo_weight": [[0.5]],
+                                   "instruction_swap": swap})
