@@ -163,13 +163,17 @@ def parse_frames(text: str) -> tuple[int, int | None]:
     return window
 
 
+class FrameWindowError(ValueError):
+    """The frame window holds fewer frames than the conditions asked for."""
+
+
 def rows_in_frames(frame_index: np.ndarray, window: tuple[int, int | None], batch: int,
                    rng: np.random.Generator) -> np.ndarray:
     """`batch` distinct dataset rows whose frame index (N,) lies in [start, stop), in random order. (batch,) int."""
     start, stop = window
     candidates = np.flatnonzero((frame_index >= start) & (frame_index < (np.inf if stop is None else stop)))
     if candidates.size < batch:
-        raise ValueError(f"only {candidates.size} frames have a frame index in [{start}, {stop if stop is not None else 'end'})"
+        raise FrameWindowError(f"only {candidates.size} frames have a frame index in [{start}, {stop if stop is not None else 'end'})"
                          f"; ask for at most that many conditions (--batch) or widen --frames")
     return rng.choice(candidates, size=batch, replace=False)
 
@@ -346,8 +350,11 @@ def main(argv=None) -> int:
     out = pathlib.Path(args.out or run / "diagnostics" / "chunk_diagnostics.json")
     if out.is_dir():  # fail now, not after the diagnosis
         ap.error(f"--out {out}: is a directory; name the JSON file to write")
-    result = diagnose(run, pathlib.Path(args.data) if args.data else None, args.batch, args.siblings, args.seed,
-                      num_steps=args.num_steps, dtype=args.dtype, frames=frames)
+    try:
+        result = diagnose(run, pathlib.Path(args.data) if args.data else None, args.batch, args.siblings, args.seed,
+                          num_steps=args.num_steps, dtype=args.dtype, frames=frames)
+    except FrameWindowError as e:
+        ap.error(str(e))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     where = "" if frames is None else f", frames {args.frames}"

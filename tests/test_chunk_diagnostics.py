@@ -140,7 +140,7 @@ def test_rows_in_frames_come_only_from_the_window_and_never_repeat():
     assert (frame_index[late] >= 150).all() and len(set(late)) == 30
     middle = cd.rows_in_frames(frame_index, (1, 50), 100, rng)
     assert ((frame_index[middle] >= 1) & (frame_index[middle] < 50)).all()
-    with pytest.raises(ValueError, match="only 4 frames"):
+    with pytest.raises(cd.FrameWindowError, match="only 4 frames"):
         cd.rows_in_frames(frame_index, (0, 1), 5, rng)
 
 
