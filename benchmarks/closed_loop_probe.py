@@ -22,14 +22,18 @@ what only the closed loop shows:
   executed one, by episode time (the first chunk, drawn where the demonstrations start, and
   later ones, in states of the policy's making).
 
-Two interventions test what those numbers suggest: ``--replan-steps`` (execute more or less
-of each chunk) and ``--noise persistent`` (every replan of an episode starts from the same
-noise, so a one-step generator keeps its sampled mode instead of drawing a new one).
+Three interventions test what those numbers suggest: ``--replan-steps`` (execute more or
+less of each chunk), ``--noise persistent`` (every replan of an episode starts from the same
+noise, so a one-step generator keeps its sampled mode instead of drawing a new one), and
+``--lead RUN --lead-chunks K`` (the first K chunks of every episode come from another
+checkpoint, e.g. flow-10's, with the same noise; the probed policy plans every later one: is
+a policy's gap in its first decisions, or in what it does after them?).
 
     python benchmarks/closed_loop_probe.py --checkpoint RUN --suite goal --episodes-per-task 10 \
-        --seed 42 [--replan-steps 5] [--noise fresh|persistent] [--swap-instruction] [--num-steps K] --out OUT
+        --seed 42 [--replan-steps 5] [--noise fresh|persistent] [--swap-instruction] [--num-steps K] \
+        [--lead RUN2 --lead-chunks K] --out OUT
 
-Writes ``OUT/closed_loop_r<R>_<noise>[_swap]_seed<S>.json`` and prints a summary. The
+Writes ``OUT/closed_loop_r<R>_<noise>[_swap][_lead<K>]_seed<S>.json`` and prints a summary. The
 references: ``--expert --replan-steps 1`` probes the scripted demonstrators on the same
 episodes, ``--demos DATASET`` measures a dataset's demonstrations (jumps and gripper
 switches). ``--table DIR`` tabulates every probe report under DIR (seeds pooled). Only the C backend:
@@ -166,7 +170,8 @@ class ProbeRollout(NamedTuple):
 
 def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.ndarray, flat: dict,
                   keys: np.ndarray, *, replan_steps: int, persistent_noise: bool = False,
-                  swap_instruction: bool = False) -> ProbeRollout:
+                  swap_instruction: bool = False, lead: evaluate.RolloutPolicy | None = None,
+                  lead_chunks: int = 0) -> ProbeRollout:
     """Episodes (N,) on MuJoCo C as `evaluate.rollout_c`, recording what they execute.
 
     ``rpolicy`` must return whole chunks (built with ``replan_steps`` = the action horizon H);
@@ -176,13 +181,18 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
     instruction (tasks in turn, never the episode's own) and records how far it lies from the
     executed one, averaged over the chunk; the episode still runs on its own chunks.
     ``rpolicy`` None: the scripted demonstrators (privileged state, one action per step,
-    ``replan_steps`` 1), the reference.
+    ``replan_steps`` 1), the reference. With ``lead`` (a policy of the same action horizon)
+    the first ``lead_chunks`` replans of every episode take its chunk instead, from the same
+    observation and noise.
     """
     horizon = 1 if rpolicy is None else rpolicy.replan_steps
     if not 1 <= replan_steps <= horizon:
         raise ValueError(f"replan_steps={replan_steps} must be within 1..{horizon} (the action horizon)")
     if swap_instruction and rpolicy is None:
         raise ValueError("swap_instruction needs a trained policy: the scripted demonstrators read no instruction")
+    if lead is not None and (rpolicy is None or lead.replan_steps != horizon or lead_chunks < 1 or swap_instruction):
+        raise ValueError("a lead needs a trained policy to follow it, the same action horizon, lead_chunks >= 1 "
+                         "and no instruction swap")
     sim = cpu_sim.CBatch(suite, task_ids, flat)
     budgets = np.asarray([suite.tasks[t].max_steps for t in task_ids])
     tids = jnp.asarray(task_ids, jnp.int32)
@@ -210,7 +220,8 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
             imgs = render(sim)
             obs = {"image": imgs[:, 0], "wrist_image": imgs[:, 1], "state": proprio(sim)}
             noise_t = 0 if persistent_noise else t
-            new = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, tids, device_keys, noise_t))
+            planner = lead if lead is not None and t // replan_steps < lead_chunks else rpolicy
+            new = np.asarray(planner.chunk_from_obs(planner.params, obs, tids, device_keys, noise_t))
             if swap_instruction and live[:, t].any():
                 partner = (tids + 1 + (t // replan_steps) % (len(suite.tasks) - 1)) % len(suite.tasks)
                 swapped = np.asarray(rpolicy.chunk_from_obs(rpolicy.params, obs, partner, device_keys, noise_t))
@@ -247,9 +258,12 @@ def swap_statistics(swap: list) -> dict:
 
 def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: int = 10, seed: int = 42,
                       replan_steps: int = 5, noise: str = "fresh", num_steps: int | None = None,
-                      noise_scale: float = 1.0, use_ema: bool = True, swap_instruction: bool = False) -> dict:
+                      noise_scale: float = 1.0, use_ema: bool = True, swap_instruction: bool = False,
+                      lead_dir=None, lead_chunks: int = 1) -> dict:
     """Rolls ``run_dir``'s policy out on one suite and returns the probe's report (see module
-    doc); ``run_dir`` None: the scripted demonstrators (``replan_steps`` must be 1)."""
+    doc); ``run_dir`` None: the scripted demonstrators (``replan_steps`` must be 1). With
+    ``lead_dir`` the first ``lead_chunks`` chunks of every episode come from that checkpoint
+    (its own sampling steps, noise scale 1)."""
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
     if run_dir is None:
@@ -263,10 +277,22 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
         horizon = policy.model_config.action_horizon
         rpolicy = evaluate.vla_policy(policy, suite, replan_steps=horizon, num_steps=num_steps,
                                       noise_scale=noise_scale)
+    lead_policy = lead_rpolicy = None
+    if lead_dir is not None:
+        if policy is None:
+            raise ValueError("a lead needs a trained policy to follow it, not the scripted demonstrators")
+        lead_policy = load_policy(lead_dir, use_ema=use_ema)
+        mine, theirs = policy.model_config, lead_policy.model_config
+        if (theirs.image_size, theirs.action_horizon) != (mine.image_size, mine.action_horizon):
+            raise ValueError(f"lead {lead_dir}: image size {theirs.image_size} and action horizon "
+                             f"{theirs.action_horizon} must match the probed policy's "
+                             f"({mine.image_size}, {mine.action_horizon})")
+        lead_rpolicy = evaluate.vla_policy(lead_policy, suite, replan_steps=horizon)
     task_ids, flat, keys = evaluate.episode_table(suite, episodes_per_task, seed)
     start = time.perf_counter()
     rec = probe_rollout(suite, rpolicy, task_ids, flat, keys, replan_steps=replan_steps,
-                        persistent_noise=noise == "persistent", swap_instruction=swap_instruction)
+                        persistent_noise=noise == "persistent", swap_instruction=swap_instruction,
+                        lead=lead_rpolicy, lead_chunks=lead_chunks if lead_rpolicy is not None else 0)
     seconds = time.perf_counter() - start
     summary = evaluate.summarize(suite, task_ids, rec.outcomes, seconds)
     return {
@@ -278,6 +304,8 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
         "device": jax.devices()[0].device_kind, "backend": "c", "suite": suite_name, "seed": seed,
         "episodes_per_task": episodes_per_task, "replan_steps": replan_steps, "action_horizon": horizon,
         "noise": noise, "episodes": len(task_ids),
+        **({"lead": {"run": str(lead_dir), "policy": policy_name(_identity(lead_policy)), "chunks": lead_chunks}}
+           if lead_policy is not None else {}),
         "outcomes": {"successes": summary["successes"], **{k: summary[k] for k in evaluate.COUNTS}},
         "per_task": [{k: t[k] for k in ("task", "successes", *evaluate.COUNTS)} for t in summary["tasks"]],
         "jumps": jump_statistics(rec.actions, rec.live, replan_steps),
@@ -290,17 +318,26 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     }
 
 
+def _identity(policy) -> dict:
+    """The fields of a report that `policy_name` reads, for a loaded policy."""
+    return {"method": policy.method, "num_steps": policy.num_steps_or_default(None),
+            "geometry": policy.config["drift"]["geometry"] if policy.method == "drift" else None}
+
+
 def _fmt(x) -> str:
     return "—" if x is None else f"{x:.3f}"
 
 
 def policy_name(report: dict) -> str:
-    """"flow-10", "drift-pdtd", "expert", ...: the method, with the flow steps or drifting geometry."""
+    """"flow-10", "drift-pdtd", "expert", ...: the method, with the flow steps or drifting
+    geometry; "drift-pdtd after 1 flow-10 chunk" for a report whose first chunks came from a lead."""
     if report["method"] == "expert":
         return "expert"
-    if report["method"] == "drift":
-        return f"drift-{report['geometry']}"
-    return f"{report['method']}-{report['num_steps']}"
+    name = f"drift-{report['geometry']}" if report["method"] == "drift" else f"{report['method']}-{report['num_steps']}"
+    lead = report.get("lead")
+    if lead:
+        name += f" after {lead['chunks']} {lead['policy']} chunk{'s' if lead['chunks'] > 1 else ''}"
+    return name
 
 
 def _mean_std(values) -> str:
@@ -389,6 +426,9 @@ def main(argv=None) -> int:
     ap.add_argument("--noise-scale", type=float, default=1.0)
     ap.add_argument("--swap-instruction", action="store_true",
                     help="also sample each chunk with another task's instruction and record how far it moves")
+    ap.add_argument("--lead", metavar="RUN",
+                    help="another checkpoint that plans the first --lead-chunks chunks of every episode")
+    ap.add_argument("--lead-chunks", type=int, default=1)
     ap.add_argument("--no-ema", action="store_true")
     ap.add_argument("--out", help="folder for closed_loop_r<R>_<noise>_seed<S>.json")
     args = ap.parse_args(argv)
@@ -417,6 +457,10 @@ def main(argv=None) -> int:
         ap.error("--expert acts every step: pass --replan-steps 1")
     if args.expert and args.swap_instruction:
         ap.error("--swap-instruction needs a checkpoint: the scripted demonstrators read no instruction")
+    if args.lead and (args.expert or args.swap_instruction):
+        ap.error("--lead needs --checkpoint (the policy that follows it) and no --swap-instruction")
+    if args.lead_chunks < 1:
+        ap.error(f"--lead-chunks must be >= 1, got {args.lead_chunks}")
     if args.replan_steps < 1:
         ap.error(f"--replan-steps must be >= 1, got {args.replan_steps}")
     if not args.noise_scale >= 0:
@@ -427,9 +471,11 @@ def main(argv=None) -> int:
                                episodes_per_task=args.episodes_per_task, seed=args.seed,
                                replan_steps=args.replan_steps, noise=args.noise, num_steps=args.num_steps,
                                noise_scale=args.noise_scale, use_ema=not args.no_ema,
-                               swap_instruction=args.swap_instruction)
+                               swap_instruction=args.swap_instruction, lead_dir=args.lead,
+                               lead_chunks=args.lead_chunks)
     swap = "_swap" if args.swap_instruction else ""
-    path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}_seed{args.seed}.json"
+    lead = f"_lead{args.lead_chunks}" if args.lead else ""
+    path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}{lead}_seed{args.seed}.json"
     path.write_text(json.dumps(report, indent=2))
     o, j = report["outcomes"], report["jumps"]
     print(f"{policy_name(report)}, {args.suite}, R = {args.replan_steps}, {args.noise} noise: "

@@ -152,7 +152,7 @@ SHIPPED = pathlib.Path(__file__).resolve().parents[1] / "docs" / "results" / "cl
 def test_the_shipped_table_is_the_shipped_reports_and_the_evaluators_episodes():
     """docs/results/closed_loop_goal: closed_loop.md is what --table makes of the reports
     beside it, and each replan-5 fresh-noise report of a drifting run (with the instruction
-    swap or without) scores what that run's learning curve (`docs/results/cpu_16k_goal/`)
+    swap or without, but without a lead) scores what that run's learning curve (`docs/results/cpu_16k_goal/`)
     scored at the same step on the same episodes."""
     reports = {p: json.loads(p.read_text()) for p in sorted(SHIPPED.rglob("closed_loop_*.json"))
                if p.name != "closed_loop_demos.json"}
@@ -160,8 +160,8 @@ def test_the_shipped_table_is_the_shipped_reports_and_the_evaluators_episodes():
     assert (SHIPPED / "closed_loop.md").read_text() == probe.report_tables(list(reports.values())) + "\n"
     checked = set()
     for path, r in reports.items():
-        if r["method"] != "drift" or (r["replan_steps"], r["noise"]) != (5, "fresh"):
-            continue
+        if r["method"] != "drift" or (r["replan_steps"], r["noise"]) != (5, "fresh") or r.get("lead"):
+            continue  # a run led by another checkpoint is not what its curve evaluated
         curve = SHIPPED.parent / "cpu_16k_goal" / f"curve_drift_{r['geometry']}_g8_s{r['run'][-2:]}.json"
         point = next(p for p in json.loads(curve.read_text())["points"] if p["step"] == r["step"])
         goal = point["suites"]["goal"]
@@ -169,3 +169,39 @@ def test_the_shipped_table_is_the_shipped_reports_and_the_evaluators_episodes():
             [goal[k] for k in ("successes", "moved", "raised", "other_raised")], path
         checked.add((r["geometry"], r["run"]))
     assert len(checked) == 9  # three geometries x three seeds
+
+
+def test_a_lead_plans_the_first_chunks_and_the_probed_policy_the_rest(tiny_run, tmp_path):
+    """Led by itself the policy rolls out as without a lead; led by another checkpoint for
+    every chunk it rolls out as that checkpoint; led for one chunk, its first R actions are
+    the lead's and the rest its own."""
+    from driftjax.envs import make_suite
+    from driftjax.runtime import load_policy
+
+    policy, earlier = load_policy(tiny_run), load_policy(tiny_run, step=100)
+    suite = make_suite("spatial", image_size=policy.model_config.image_size)
+    task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=5)
+    keep = np.array([1, 6])
+    task_ids, keys = task_ids[keep], keys[keep]
+    flat = {k: v[keep] for k, v in flat.items()}
+    horizon = policy.model_config.action_horizon
+    own, other = (evaluate.vla_policy(p, suite, replan_steps=horizon) for p in (policy, earlier))
+    rollout = lambda p, **kw: probe.probe_rollout(suite, p, task_ids, flat, keys, replan_steps=5, **kw)  # noqa: E731
+    alone, other_alone = rollout(own).actions, rollout(other).actions
+    assert not np.allclose(alone[:, :5], other_alone[:, :5])  # two checkpoints that act differently
+    np.testing.assert_array_equal(rollout(own, lead=own, lead_chunks=1).actions, alone)
+    led_throughout = rollout(own, lead=other, lead_chunks=10_000).actions
+    np.testing.assert_array_equal(led_throughout, other_alone)
+    led_once = rollout(own, lead=other, lead_chunks=1).actions
+    np.testing.assert_array_equal(led_once[:, :5], other_alone[:, :5])
+    assert not np.allclose(led_once[:, 5:10], other_alone[:, 5:10])  # then its own chunks, from where the lead left it
+    with pytest.raises(ValueError, match="lead"):
+        rollout(own, lead=other, lead_chunks=1, swap_instruction=True)
+
+    assert probe.main(["--checkpoint", str(tiny_run), "--lead", str(tiny_run), "--lead-chunks", "2", "--suite", "spatial",
+                       "--episodes-per-task", "1", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "closed_loop_r5_fresh_lead2_seed42.json").read_text())
+    assert report["lead"] == {"run": str(tiny_run), "policy": probe.policy_name({**report, "lead": None}), "chunks": 2}
+    assert probe.policy_name(report).endswith(f"after 2 {report['lead']['policy']} chunks")
+    with pytest.raises(SystemExit):
+        probe.main(["--checkpoint", str(tiny_run), "--lead", str(tiny_run), "--lead-chunks", "0", "--out", str(tmp_path)])
