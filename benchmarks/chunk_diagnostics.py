@@ -52,6 +52,9 @@ removing it, while one step (t = 1, where the network is trained most) is unaffe
         [--num-steps K] [--dtype float32|bfloat16] [--frames START:STOP]
 
 Prints a table and writes ``<RUN>/diagnostics/chunk_diagnostics.json`` (or ``--out``).
+``--table DIR`` instead pools every report under DIR into ``DIR/chunk_diagnostics.md``: one
+row per policy and frame window, the translation channels' instruction swap and errors as
+mean ± sample std over the reports (seeds).
 """
 
 from __future__ import annotations
@@ -321,9 +324,61 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+TRANSLATION = slice(0, 3)  # dx, dy, dz
+
+
+def _policy_name(report: dict) -> str:
+    if report["method"] == "drift":
+        return f"drift-{report['geometry']}"
+    return f"{report['method']}-{report['num_steps']}"
+
+
+def _frames_label(frames) -> str:
+    return "all" if frames is None else f"{frames[0]}:{'' if frames[1] is None else frames[1]}"
+
+
+def swap_table(reports: list[dict]) -> str:
+    """Markdown, one row per (policy, frame window) of chunk-diagnostics reports with an
+    instruction swap: translation-channel means (normalized units) of the demos' spread about
+    their batch mean, the sibling mean's error with the true and the swapped instruction, and
+    the swap's shift of the sibling mean (absolute and over the spread), mean ± sample std
+    over the reports."""
+    rows: dict[tuple, list[dict]] = {}
+    for r in reports:
+        if r.get("instruction_swap"):
+            rows.setdefault((_policy_name(r), _frames_label(r.get("frames"))), []).append(r)
+
+    def cell(values):
+        values = np.asarray(list(values), np.float64)
+        sd = f" ± {values.std(ddof=1):.3f}" if len(values) > 1 else ""
+        return f"{values.mean():.3f}{sd}"
+
+    def channel_mean(values):  # None (undefined ratio) never occurs on the translations
+        return float(np.mean(values[TRANSLATION]))
+
+    head = ["policy", "frames", "runs", "conditions", "demo spread (unconditional)", "error, true instruction",
+            "error, swapped", "swap shift", "swap shift / spread"]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    def order(item):  # by policy, then "all" before the windows in their order of episode time
+        (name, _), group = item
+        frames = group[0].get("frames")
+        return name, (-1, -1) if frames is None else (frames[0], np.inf if frames[1] is None else frames[1])
+
+    for (name, label), group in sorted(rows.items(), key=order):
+        swaps = [g["instruction_swap"] for g in group]
+        cells = [cell(channel_mean(g["unconditional"]) for g in group),
+                 cell(channel_mean(w["error_true"]) for w in swaps), cell(channel_mean(w["error_swapped"]) for w in swaps),
+                 cell(channel_mean(w["shift"]) for w in swaps), cell(channel_mean(w["effect"]) for w in swaps)]
+        lines.append(f"| {name} | {label} | {len(group)} | "
+                     f"{sum(w['conditions'] for w in swaps)} | {' | '.join(cells)} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", required=True, help="a driftjax run directory")
+    ap.add_argument("--checkpoint", help="a driftjax run directory")
+    ap.add_argument("--table", metavar="DIR",
+                    help="instead of diagnosing: tabulate the instruction swap of every report under DIR")
     ap.add_argument("--data", default=None, help="dataset (default: the run's training data)")
     ap.add_argument("--batch", type=int, default=64, help="conditions")
     ap.add_argument("--siblings", type=int, default=16, help="chunks generated per condition")
@@ -335,6 +390,21 @@ def main(argv=None) -> int:
                     help="draw the conditions from frames with index in [START, STOP) of their episode (default: all)")
     ap.add_argument("--out", default=None, help="output JSON (default RUN/diagnostics/chunk_diagnostics.json)")
     args = ap.parse_args(argv)
+    if args.table:
+        reports = [json.loads(p.read_text()) for p in sorted(pathlib.Path(args.table).rglob("*.json"))]
+        reports = [r for r in reports if r.get("instruction_swap") and "sibling_mean_error" in r]
+        older = [r for r in reports if "shift" not in r["instruction_swap"]]
+        if older:  # written before the swap's absolute shift was recorded: rerun them to include them
+            print(f"skipped {len(older)} report(s) without the swap's shift: " + ", ".join(r["checkpoint"] for r in older))
+            reports = [r for r in reports if "shift" in r["instruction_swap"]]
+        if not reports:
+            ap.error(f"--table {args.table}: no chunk-diagnostics report with an instruction swap under it")
+        text = swap_table(reports)
+        (pathlib.Path(args.table) / "chunk_diagnostics.md").write_text(text + "\n")
+        print(text)
+        return 0
+    if not args.checkpoint:
+        ap.error("--checkpoint is required (or --table DIR)")
     try:
         frames = None if args.frames is None else parse_frames(args.frames)
     except ValueError as e:

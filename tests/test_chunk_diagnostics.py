@@ -177,3 +177,35 @@ def test_ratios_are_undefined_on_a_channel_the_demonstrations_hold_still():
                                    "pdtd_demo_distance_ratio": [1.0] * 4, "pdtd_demo_weight": [[0.5]] * 4,
                                    "chunk_demo_distance_ratio": [1.0], "chunk_demo_weight": [[0.5]],
                                    "instruction_swap": swap})
+
+
+def _swap_report(method, geometry, frames, shift, error_true=0.2):
+    seven = lambda v: [v, v, v, 0.0, 0.0, 0.0, 0.0]  # noqa: E731 (only the translations are tabulated)
+    return {"checkpoint": "run", "method": method, "geometry": geometry, "num_steps": 10 if method == "flow" else 1,
+            "frames": frames, "unconditional": seven(0.5), "sibling_mean_error": seven(0.1),
+            "instruction_swap": {"conditions": 8, "effect": seven(shift / 0.5), "shift": seven(shift),
+                                 "error_true": seven(error_true), "error_swapped": seven(error_true + shift)}}
+
+
+def test_the_swap_table_pools_seeds_per_policy_and_frame_window_in_episode_order():
+    reports = [_swap_report("drift", "pdtd", [1, 50], 0.1), _swap_report("drift", "pdtd", [0, 1], 0.02),
+               _swap_report("drift", "pdtd", [0, 1], 0.04), _swap_report("flow", None, None, 0.3),
+               _swap_report("drift", "pdtd", [50, None], 0.2), {**_swap_report("flow", None, None, 0.3),
+                                                                 "instruction_swap": None}]
+    lines = cd.swap_table(reports).splitlines()[2:]
+    assert [line.split(" | ")[:3] for line in lines] == [["| drift-pdtd", "0:1", "2"], ["| drift-pdtd", "1:50", "1"],
+                                                        ["| drift-pdtd", "50:", "1"], ["| flow-10", "all", "1"]]
+    cells = lines[0].rstrip(" |").split(" | ")
+    assert cells[3] == "16" and cells[7] == "0.030 ± 0.014" and cells[8] == "0.060 ± 0.028"
+
+
+def test_the_shipped_frame_window_table_is_the_reports_beside_it():
+    import json
+    import pathlib
+
+    shipped = pathlib.Path(__file__).resolve().parents[1] / "docs" / "results" / "closed_loop_goal" / "offline_frames"
+    reports = [json.loads(p.read_text()) for p in sorted(shipped.glob("*.json"))]
+    assert len(reports) == 48  # four policies x three seeds x four windows ("all" and three of episode time)
+    assert (shipped / "chunk_diagnostics.md").read_text() == cd.swap_table(reports) + "\n"
+    first = [r for r in reports if r["frames"] == [0, 1]]
+    assert len(first) == 12 and all(r["batch"] == 64 for r in first)
