@@ -166,6 +166,7 @@ class ProbeRollout(NamedTuple):
     min_target: np.ndarray  # (N,) closest approach to the named object while live, metres
     min_other: np.ndarray  # (N,) ... to any other movable object (inf if none)
     swap: list  # (t, (L, 7) |chunk - chunk with another task's instruction|) per replan, live envs only
+    first_step: np.ndarray  # (N, len(OUTCOMES)) int, control steps run when each outcome first held; -1: never
 
 
 def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.ndarray, flat: dict,
@@ -211,6 +212,7 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
     others = suite.active[task_ids] & suite.movable[None]  # (N, E) movable objects in the scene ...
     others[np.arange(n), target] = False  # ... but the named one
     min_target, min_other = np.full(n, np.inf), np.full(n, np.inf)
+    first_step = np.full((n, len(evaluate.OUTCOMES)), -1)
     for t in range(steps):
         live[:, t] = (t < budgets) & ~reached[:, 0]
         if rpolicy is None:
@@ -238,11 +240,13 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
         min_other = np.where(live[:, t], np.minimum(min_other, np.where(others, dist, np.inf).min(axis=1)), min_other)
         now = np.asarray(outcomes_now(jnp.asarray(priv["pos"]), start_pos, tids))
         reached = evaluate.latch(reached, now, t, budgets)
+        first_step = np.where(reached & (first_step < 0), t + 1, first_step)
         if reached[:, 0].all():
             actions, live = actions[:, : t + 1], live[:, : t + 1]
             break
     rows = np.concatenate(disagreement) if disagreement else np.zeros((0, 7), np.float32)
-    return ProbeRollout(dict(zip(evaluate.OUTCOMES, reached.T)), actions, live, rows, min_target, min_other, swap)
+    return ProbeRollout(dict(zip(evaluate.OUTCOMES, reached.T)), actions, live, rows, min_target, min_other, swap,
+                        first_step)
 
 
 def swap_statistics(swap: list) -> dict:
@@ -314,6 +318,8 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
         "reach": reach_statistics(rec.min_target, rec.min_other),
         **({"instruction_swap": swap_statistics(rec.swap)} if swap_instruction else {}),
         "live_steps_per_episode": float(rec.live.sum(axis=1).mean()),
+        # per outcome, per episode (the evaluator's order): control steps run when it first held, -1 never
+        "first_step": {k: rec.first_step[:, i].tolist() for i, k in enumerate(evaluate.OUTCOMES)},
         "seconds": seconds,
     }
 

@@ -68,6 +68,11 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     for k in evaluate.OUTCOMES:
         np.testing.assert_array_equal(outcomes[k], expected[k], err_msg=k)
     assert np.abs(actions).max() <= 1.0 and live[:, 0].all()
+    for i, k in enumerate(evaluate.OUTCOMES):  # an outcome has a first step exactly when it was reached
+        np.testing.assert_array_equal(rec.first_step[:, i] > 0, outcomes[k], err_msg=k)
+    finished = rec.first_step[:, 0] > 0  # a success ends the episode: its first step is the episode's length
+    np.testing.assert_array_equal(rec.first_step[finished, 0], live[finished].sum(axis=1))
+    assert np.all((rec.first_step <= live.sum(axis=1)[:, None]) | (rec.first_step < 0))
     assert disagreement.shape[1] == 7 and len(disagreement) == live[:, 5::5].sum()
     # closest approaches: to the named object (the red cube of these tasks), never further than
     # where the episode started, and to the other red cube of the scene
@@ -116,11 +121,15 @@ def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_o
     task_ids, keys = task_ids[keep], keys[keep]
     flat = {k: v[keep] for k, v in flat.items()}
     expected, _ = evaluate.rollout_c(suite, None, task_ids, flat, keys, expert=True)
-    outcomes, actions, live, disagreement, near, other, _ = probe.probe_rollout(suite, None, task_ids, flat, keys,
-                                                                                 replan_steps=1)
+    rec = probe.probe_rollout(suite, None, task_ids, flat, keys, replan_steps=1)
+    outcomes, actions, live, disagreement, near, other = rec[:6]
     for k in evaluate.OUTCOMES:
         np.testing.assert_array_equal(outcomes[k], expected[k], err_msg=k)
     assert outcomes["success"].all() and len(disagreement) == 0
+    # every episode ends at its success; what success needs (the named cube moved) came first
+    np.testing.assert_array_equal(rec.first_step[:, 0], live.sum(axis=1))
+    moved = evaluate.OUTCOMES.index("moved")
+    assert np.all((0 < rec.first_step[:, moved]) & (rec.first_step[:, moved] <= rec.first_step[:, 0]))
     assert np.all(near < 0.03) and np.all(near < other)
     with pytest.raises(ValueError, match="within 1..1"):
         probe.probe_rollout(suite, None, task_ids, flat, keys, replan_steps=5)
