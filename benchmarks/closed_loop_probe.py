@@ -369,7 +369,12 @@ def table(reports: list[dict]) -> str:
             "jump within chunks (transl.)", "jump at boundaries (transl.)", "replan disagreement (transl.)",
             "gripper switches / episode", "reached ≤ 3 cm", "closer to another object"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-    for (name, r, noise, suite), group in sorted(rows.items()):
+    def order(item):  # a policy alone, then led by another for more and more chunks
+        (name, r, noise, suite), group = item
+        lead = group[0].get("lead")
+        return (name.split(" after ")[0], lead["policy"] if lead else "", lead["chunks"] if lead else 0, r, noise, suite)
+
+    for (name, r, noise, suite), group in sorted(rows.items(), key=order):
         counts = [sum(g["outcomes"][k] for g in group) for k in ("successes", *evaluate.COUNTS[:3])]
         episodes = sum(g["episodes"] for g in group)
         cells = [
@@ -405,11 +410,60 @@ def swap_table(reports: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _two_proportion_z(hits_a: int, hits_b: int, n: int) -> float | None:
+    """z of hits_b / n against hits_a / n (pooled; None when both rates are 0 or 1)."""
+    pooled = (hits_a + hits_b) / (2 * n)
+    se = np.sqrt(pooled * (1 - pooled) * 2 / n) if n else 0.0
+    return None if se == 0 else float((hits_b - hits_a) / n / se)
+
+
+def handoff_table(reports: list[dict]) -> str:
+    """Markdown, one row per (follower, lead, lead chunks K): the follower's run with the lead
+    paired with the lead's own run on the same episodes (same seed, R and noise). Both run
+    the same steps up to the handoff at step K·R, so the row counts, pooled over the pairs
+    (seeds), the episodes that had not moved the named object by then, and of those how many
+    the lead moved afterwards on its own and how many the follower did from the same states
+    (z: two-proportion, follower against lead). Raises ValueError when a pair differs before
+    the handoff (not the same episodes)."""
+    moved = evaluate.OUTCOMES.index("moved")
+    alone = {(r["run"], r["seed"], r["replan_steps"], r["noise"]): r for r in reports
+             if not r.get("lead") and "first_step" in r and "instruction_swap" not in r}
+    rows: dict[tuple, list] = {}
+    for r in reports:
+        lead = r.get("lead")
+        pair = lead and alone.get((lead["run"], r["seed"], r["replan_steps"], r["noise"]))
+        if not pair or "first_step" not in r:
+            continue
+        handoff = lead["chunks"] * r["replan_steps"]
+        led, own = np.asarray(r["first_step"]["moved"]), np.asarray(pair["first_step"]["moved"])
+        early = (own > 0) & (own <= handoff)
+        if not np.array_equal(early, (led > 0) & (led <= handoff)) or r["episodes"] != pair["episodes"]:
+            raise ValueError(f"{r['run']} led by {lead['run']}: the two runs differ before the handoff at step "
+                             f"{handoff}; they are not the same episodes")
+        key = (policy_name({**r, "lead": None}), lead["policy"], lead["chunks"], r["replan_steps"], r["noise"])
+        rows.setdefault(key, []).append((int(early.sum()), int((~early).sum()), int((own > handoff).sum()),
+                                         int((led > handoff).sum())))
+    head = ["follower", "lead", "lead chunks", "handoff step", "pairs", "moved by the handoff", "not yet moved",
+            "moved after it: lead on its own", "moved after it: follower", "z"]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for (follower, lead, k, r, noise), group in sorted(rows.items()):
+        early, left, own_after, led_after = (sum(g[i] for g in group) for i in range(4))
+        z = _two_proportion_z(own_after, led_after, left)
+        lines.append(f"| {follower} | {lead} | {k} | {k * r} | {len(group)} | {early} | {left} | "
+                     f"{own_after} ({own_after / left:.2f}) | {led_after} ({led_after / left:.2f}) | "
+                     f"{'—' if z is None else f'{z:+.1f}'} |")
+    return "\n".join(lines)
+
+
 def report_tables(reports: list[dict]) -> str:
-    """What ``--table`` writes: `table`, then `swap_table` if any report has the swap."""
+    """What ``--table`` writes: `table`, then `swap_table` if any report has the swap and
+    `handoff_table` if any has a lead."""
     text = table(reports)
     if any("instruction_swap" in r for r in reports):
         text += "\n\nInstruction swap in closed loop:\n\n" + swap_table(reports)
+    if any(r.get("lead") for r in reports):
+        text += "\n\nAfter the handoff from a lead, against the lead on its own from the same states:\n\n" + \
+            handoff_table(reports)
     return text
 
 

@@ -167,6 +167,8 @@ def test_the_shipped_table_is_the_shipped_reports_and_the_evaluators_episodes():
                if p.name != "closed_loop_demos.json"}
     assert reports
     assert (SHIPPED / "closed_loop.md").read_text() == probe.report_tables(list(reports.values())) + "\n"
+    # one set of episodes for every run and intervention (the curves' episodes), so rows pair up
+    assert {(r["seed"], r["episodes_per_task"], r["suite"]) for r in reports.values()} == {(42, 10, "goal")}
     checked = set()
     for path, r in reports.items():
         if r["method"] != "drift" or (r["replan_steps"], r["noise"]) != (5, "fresh") or r.get("lead"):
@@ -214,3 +216,27 @@ def test_a_lead_plans_the_first_chunks_and_the_probed_policy_the_rest(tiny_run, 
     assert probe.policy_name(report).endswith(f"after 2 {report['lead']['policy']} chunks")
     with pytest.raises(SystemExit):
         probe.main(["--checkpoint", str(tiny_run), "--lead", str(tiny_run), "--lead-chunks", "0", "--out", str(tmp_path)])
+
+
+def _handoff_report(run, moved_steps, lead=None):
+    outcomes = {k: [-1] * len(moved_steps) for k in evaluate.OUTCOMES}
+    outcomes["moved"] = list(moved_steps)
+    return {"run": run, "seed": 42, "replan_steps": 5, "noise": "fresh", "episodes": len(moved_steps),
+            "method": "drift", "geometry": "chunk", "num_steps": 1, "first_step": outcomes, "lead": lead}
+
+
+def test_the_handoff_table_counts_what_each_policy_moves_after_the_handoff_from_the_same_states():
+    flow = {**_handoff_report("flow", [3, 12, -1, 40, 9, -1]), "method": "flow", "geometry": None, "num_steps": 10}
+    lead = {"run": "flow", "policy": "flow-10", "chunks": 2}  # handoff at step 10
+    led = _handoff_report("chunk", [3, -1, 30, -1, 9, -1], lead)  # the same episodes up to step 10
+    lines = probe.handoff_table([flow, led]).splitlines()
+    assert len(lines) == 3
+    cells = lines[2].strip("| ").split(" | ")
+    # moved by step 10 in both: episodes 0 and 4; of the other four, flow-10 moved 2 (12, 40), the follower 1 (30)
+    assert cells[:9] == ["drift-chunk", "flow-10", "2", "10", "1", "2", "4", "2 (0.50)", "1 (0.25)"]
+    assert float(cells[9]) < 0
+    differs = _handoff_report("chunk", [-1, -1, 30, -1, 9, -1], lead)  # episode 0 not moved by step 10: other episodes
+    with pytest.raises(ValueError, match="not the same episodes"):
+        probe.handoff_table([flow, differs])
+    other_seed = {**led, "seed": 7}  # no run of the lead on these episodes: no row
+    assert len(probe.handoff_table([flow, other_seed]).splitlines()) == 2
