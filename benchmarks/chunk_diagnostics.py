@@ -176,8 +176,9 @@ def rows_in_frames(frame_index: np.ndarray, window: tuple[int, int | None], batc
     start, stop = window
     candidates = np.flatnonzero((frame_index >= start) & (frame_index < (np.inf if stop is None else stop)))
     if candidates.size < batch:
-        raise FrameWindowError(f"only {candidates.size} frames have a frame index in [{start}, {stop if stop is not None else 'end'})"
-                         f"; ask for at most that many conditions (--batch) or widen --frames")
+        end = "end" if stop is None else stop
+        raise FrameWindowError(f"only {candidates.size} frames have a frame index in [{start}, {end}); ask for at "
+                               "most that many conditions (--batch) or widen --frames")
     return rng.choice(candidates, size=batch, replace=False)
 
 
@@ -359,6 +360,7 @@ def swap_table(reports: list[dict]) -> str:
     head = ["policy", "frames", "runs", "conditions", "demo spread (unconditional)", "error, true instruction",
             "error, swapped", "swap shift", "swap shift / spread"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+
     def order(item):  # by policy, then "all" before the windows in their order of episode time
         (name, _), group = item
         frames = group[0].get("frames")

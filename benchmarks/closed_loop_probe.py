@@ -36,8 +36,11 @@ a policy's gap in its first decisions, or in what it does after them?).
 Writes ``OUT/closed_loop_r<R>_<noise>[_swap][_lead<K>]_seed<S>.json`` and prints a summary. The
 references: ``--expert --replan-steps 1`` probes the scripted demonstrators on the same
 episodes, ``--demos DATASET`` measures a dataset's demonstrations (jumps and gripper
-switches). ``--table DIR`` tabulates every probe report under DIR (seeds pooled). Only the C backend:
-the probe records every executed action, which the MJX rollout keeps on the device.
+switches). ``--table DIR`` tabulates every probe report under DIR (seeds pooled), with, for
+led runs, the handoff table: each report records the control step at which every outcome
+first held, so a led run and its lead's own run on the same episodes, identical up to the
+handoff, are compared on what each moves after it. Only the C backend: the probe records
+every executed action, which the MJX rollout keeps on the device.
 """
 
 from __future__ import annotations
