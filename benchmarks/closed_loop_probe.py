@@ -61,6 +61,7 @@ from driftjax import evaluate
 from driftjax.compile_cache import enable_compilation_cache
 from driftjax.envs import cpu_sim, make_suite
 from driftjax.runtime import load_policy
+from cpu_study import two_proportion_z  # benchmarks/cpu_study.py, the study's z-tests
 from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
 
 # Channel groups of the 7-d action: end-effector translation, rotation, gripper.
@@ -304,9 +305,9 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     summary = evaluate.summarize(suite, task_ids, rec.outcomes, seconds)
     return {
         "benchmark": "closed_loop_probe", "run": None if policy is None else str(run_dir),
-        "step": None if policy is None else policy.step, "method": "expert" if policy is None else policy.method,
-        "geometry": policy.config["drift"]["geometry"] if policy is not None and policy.method == "drift" else None,
-        "num_steps": None if policy is None else policy.num_steps_or_default(num_steps), "noise_scale": noise_scale,
+        "step": None if policy is None else policy.step,
+        **({"method": "expert", "geometry": None, "num_steps": None} if policy is None else _identity(policy, num_steps)),
+        "noise_scale": noise_scale,
         "use_ema": use_ema,
         "device": jax.devices()[0].device_kind, "backend": "c", "suite": suite_name, "seed": seed,
         "episodes_per_task": episodes_per_task, "replan_steps": replan_steps, "action_horizon": horizon,
@@ -327,10 +328,12 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     }
 
 
-def _identity(policy) -> dict:
-    """The fields of a report that `policy_name` reads, for a loaded policy."""
-    return {"method": policy.method, "num_steps": policy.num_steps_or_default(None),
-            "geometry": policy.config["drift"]["geometry"] if policy.method == "drift" else None}
+def _identity(policy, num_steps: int | None = None) -> dict:
+    """The fields of a report that `policy_name` reads, for a loaded policy sampled with
+    ``num_steps`` (None: its own)."""
+    return {"method": policy.method,
+            "geometry": policy.config["drift"]["geometry"] if policy.method == "drift" else None,
+            "num_steps": policy.num_steps_or_default(num_steps)}
 
 
 def _fmt(x) -> str:
@@ -372,10 +375,12 @@ def table(reports: list[dict]) -> str:
             "jump within chunks (transl.)", "jump at boundaries (transl.)", "replan disagreement (transl.)",
             "gripper switches / episode", "reached ≤ 3 cm", "closer to another object"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+
     def order(item):  # a policy alone, then led by another for more and more chunks
-        (name, r, noise, suite), group = item
+        (_, r, noise, suite), group = item
         lead = group[0].get("lead")
-        return (name.split(" after ")[0], lead["policy"] if lead else "", lead["chunks"] if lead else 0, r, noise, suite)
+        return (policy_name({**group[0], "lead": None}), lead["policy"] if lead else "", lead["chunks"] if lead else 0,
+                r, noise, suite)
 
     for (name, r, noise, suite), group in sorted(rows.items(), key=order):
         counts = [sum(g["outcomes"][k] for g in group) for k in ("successes", *evaluate.COUNTS[:3])]
@@ -413,13 +418,6 @@ def swap_table(reports: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _two_proportion_z(hits_a: int, hits_b: int, n: int) -> float | None:
-    """z of hits_b / n against hits_a / n (pooled; None when both rates are 0 or 1)."""
-    pooled = (hits_a + hits_b) / (2 * n)
-    se = np.sqrt(pooled * (1 - pooled) * 2 / n) if n else 0.0
-    return None if se == 0 else float((hits_b - hits_a) / n / se)
-
-
 def handoff_table(reports: list[dict]) -> str:
     """Markdown, one row per (follower, lead, lead chunks K): the follower's run with the lead
     paired with the lead's own run on the same episodes (same seed, R and noise). Both run
@@ -428,7 +426,6 @@ def handoff_table(reports: list[dict]) -> str:
     the lead moved afterwards on its own and how many the follower did from the same states
     (z: two-proportion, follower against lead). Raises ValueError when a pair differs before
     the handoff (not the same episodes)."""
-    moved = evaluate.OUTCOMES.index("moved")
     alone = {(r["run"], r["seed"], r["replan_steps"], r["noise"]): r for r in reports
              if not r.get("lead") and "first_step" in r and "instruction_swap" not in r}
     rows: dict[tuple, list] = {}
@@ -451,7 +448,8 @@ def handoff_table(reports: list[dict]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for (follower, lead, k, r, noise), group in sorted(rows.items()):
         early, left, own_after, led_after = (sum(g[i] for g in group) for i in range(4))
-        z = _two_proportion_z(own_after, led_after, left)
+        undefined = own_after + led_after in (0, 2 * left)  # both rates 0 or both 1: no z
+        z = None if undefined else two_proportion_z(led_after, left, own_after, left)
         lines.append(f"| {follower} | {lead} | {k} | {k * r} | {len(group)} | {early} | {left} | "
                      f"{own_after} ({own_after / left:.2f}) | {led_after} ({led_after / left:.2f}) | "
                      f"{'—' if z is None else f'{z:+.1f}'} |")
