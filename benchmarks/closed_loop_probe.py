@@ -17,6 +17,12 @@ what only the closed loop shows:
   fails to take it, or goes for the wrong one;
 * **gripper switches**: how often per episode the executed gripper command crosses from
   open (below -0.5) to closed (above +0.5) or back; wavering inside the band does not count;
+* **contact**: of the episodes that brought the end effector within 3 cm of the named
+  object, how many raised it; where the gripper was commanded closed (the fraction of
+  open-to-closed crossings issued within 3 cm of the object: a grasp, not a clutch at air);
+  and how undecided the command was on the approach (open / between / closed, over the
+  steps within 5 cm of the object before it was first raised): tells a policy that arrives
+  and fails to close from one that closes in the wrong place or half-closes;
 * **instruction swap** (``--swap-instruction``): each chunk sampled again from the same
   frames, state and noise with another task's instruction, and how far it lies from the
   executed one, by episode time (the first chunk, drawn where the demonstrations start, and
@@ -81,19 +87,25 @@ def _group_means(values: np.ndarray, weights: np.ndarray) -> dict[str, float | N
 GRIP_BAND = 0.5  # |command| beyond which the gripper counts as commanded open (< 0) or closed (> 0)
 
 
-def gripper_switches(grip: np.ndarray, live: np.ndarray) -> np.ndarray:
-    """(N, T) gripper commands in [-1, 1], (N, T) live mask -> (N,) int: the crossings from
-    open (< -GRIP_BAND) to closed (> +GRIP_BAND) or back among each episode's live steps
-    (a hysteresis count, so noise around one side never counts)."""
+def gripper_crossings(grip: np.ndarray, live: np.ndarray) -> np.ndarray:
+    """(N, T) gripper commands in [-1, 1], (N, T) live mask -> (N, T) int8: +1 at each live step
+    whose command crosses from open (< -GRIP_BAND) to closed (> +GRIP_BAND), -1 back, 0
+    otherwise (a hysteresis: noise around one side, or wavering inside the band, never counts;
+    the first command outside the band sets the side and is no crossing)."""
     n, t = grip.shape
     side = np.zeros(n, np.int8)  # 0 until the first command outside the band
-    count = np.zeros(n, np.int64)
+    events = np.zeros((n, t), np.int8)
     for i in range(t):
         now = np.where(grip[:, i] > GRIP_BAND, 1, np.where(grip[:, i] < -GRIP_BAND, -1, 0)).astype(np.int8)
         now = np.where(live[:, i], now, 0)
-        count += (now != 0) & (side != 0) & (now != side)
+        events[:, i] = np.where((now != 0) & (side != 0) & (now != side), now, 0)
         side = np.where(now != 0, now, side)
-    return count
+    return events
+
+
+def gripper_switches(grip: np.ndarray, live: np.ndarray) -> np.ndarray:
+    """(N, T) gripper commands, (N, T) live mask -> (N,) int: `gripper_crossings` either way."""
+    return (gripper_crossings(grip, live) != 0).sum(axis=1)
 
 
 def jump_statistics(actions: np.ndarray, live: np.ndarray, replan_steps: int) -> dict:
@@ -142,6 +154,7 @@ def demonstration_reference(root) -> dict:
 
 
 REACH_M = (0.03, 0.05)  # closest-approach thresholds reported, metres (a cube is 4 cm across)
+GRASP_M, APPROACH_M = REACH_M  # a close within GRASP_M is at the object; APPROACH_M bounds the approach
 
 
 def reach_statistics(min_target: np.ndarray, min_other: np.ndarray) -> dict:
@@ -152,6 +165,42 @@ def reach_statistics(min_target: np.ndarray, min_other: np.ndarray) -> dict:
     return {"median_m": float(np.median(min_target)),
             "within": {f"{r:g}": float((min_target <= r).mean()) for r in REACH_M},
             "closer_to_other": float((min_other < min_target).mean())}
+
+
+def contact_statistics(grip: np.ndarray, live: np.ndarray, distance: np.ndarray, min_target: np.ndarray,
+                       first_raised: np.ndarray) -> dict:
+    """What happens at the named object (see the module doc's **contact**).
+
+    Args:
+      grip: (N, T) executed gripper commands in [-1, 1].
+      live: (N, T) bool, the steps each episode was still running.
+      distance: (N, T) end effector to the named object when each step's command was
+        issued, metres.
+      min_target: (N,) closest approach while live (`reach_statistics`'), metres.
+      first_raised: (N,) control steps run when the named object was first raised, -1 never
+        (`ProbeRollout.first_step`'s ``raised`` column).
+    Returns:
+      {"reached": episodes within GRASP_M, "raised_of_reached": the fraction of those that
+      raised it (None if none reached), "closes_per_episode", "closes_at_object": the fraction
+      of open-to-closed crossings issued within GRASP_M (None if none), "approach_steps": live
+      steps within APPROACH_M before the first raise, per episode, "approach_command": of
+      those steps the fractions commanded {"open", "between", "closed"} (None if none)}.
+    """
+    grip, live, distance = np.asarray(grip, np.float64), np.asarray(live, bool), np.asarray(distance, np.float64)
+    n, t = live.shape
+    reached = np.asarray(min_target) <= GRASP_M
+    raised = np.asarray(first_raised) > 0
+    closes = gripper_crossings(grip, live) > 0
+    before_raise = np.where(raised[:, None], np.arange(t)[None] < np.asarray(first_raised)[:, None], True)
+    approach = live & before_raise & (distance <= APPROACH_M)
+    sides = {"open": grip < -GRIP_BAND, "between": np.abs(grip) <= GRIP_BAND, "closed": grip > GRIP_BAND}
+    return {"reached": int(reached.sum()),
+            "raised_of_reached": float((raised & reached).sum() / reached.sum()) if reached.any() else None,
+            "closes_per_episode": float(closes.sum() / n) if n else 0.0,
+            "closes_at_object": float((closes & (distance <= GRASP_M)).sum() / closes.sum()) if closes.any() else None,
+            "approach_steps": float(approach.sum() / n) if n else 0.0,
+            "approach_command": ({k: float((v & approach).sum() / approach.sum()) for k, v in sides.items()}
+                                 if approach.any() else None)}
 
 
 # Episode-time bins (control steps) of the closed-loop instruction swap: the first chunk, drawn
@@ -169,6 +218,7 @@ class ProbeRollout(NamedTuple):
     disagreement: np.ndarray  # (M, 7) |new - old chunk| over their overlap, per live replan after the first
     min_target: np.ndarray  # (N,) closest approach to the named object while live, metres
     min_other: np.ndarray  # (N,) ... to any other movable object (inf if none)
+    target_distance: np.ndarray  # (N, T) end effector to the named object when each step's command was issued, metres
     swap: list  # (t, (L, 7) |chunk - chunk with another task's instruction|) per replan, live envs only
     first_step: np.ndarray  # (N, len(OUTCOMES)) int, control steps run when each outcome first held; -1: never
 
@@ -216,9 +266,12 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
     others = suite.active[task_ids] & suite.movable[None]  # (N, E) movable objects in the scene ...
     others[np.arange(n), target] = False  # ... but the named one
     min_target, min_other = np.full(n, np.inf), np.full(n, np.inf)
+    target_distance = np.zeros((n, steps))
+    priv = sim.privileged()
     first_step = np.full((n, len(evaluate.OUTCOMES)), -1)
     for t in range(steps):
         live[:, t] = (t < budgets) & ~reached[:, 0]
+        target_distance[:, t] = np.linalg.norm(priv["pos"][np.arange(n), target] - priv["eef"], axis=-1)
         if rpolicy is None:
             a, es = expert_act(es, sim.privileged())
             chunk = np.asarray(a)[:, None]
@@ -246,11 +299,11 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
         reached = evaluate.latch(reached, now, t, budgets)
         first_step = np.where(reached & (first_step < 0), t + 1, first_step)
         if reached[:, 0].all():
-            actions, live = actions[:, : t + 1], live[:, : t + 1]
+            actions, live, target_distance = actions[:, : t + 1], live[:, : t + 1], target_distance[:, : t + 1]
             break
     rows = np.concatenate(disagreement) if disagreement else np.zeros((0, 7), np.float32)
-    return ProbeRollout(dict(zip(evaluate.OUTCOMES, reached.T)), actions, live, rows, min_target, min_other, swap,
-                        first_step)
+    return ProbeRollout(dict(zip(evaluate.OUTCOMES, reached.T)), actions, live, rows, min_target, min_other,
+                        target_distance, swap, first_step)
 
 
 def swap_statistics(swap: list) -> dict:
@@ -320,6 +373,8 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
         "replan_disagreement": _group_means(rec.disagreement, np.ones(len(rec.disagreement))),
         "replans_compared": int(len(rec.disagreement)),
         "reach": reach_statistics(rec.min_target, rec.min_other),
+        "contact": contact_statistics(rec.actions[..., 6], rec.live, rec.target_distance, rec.min_target,
+                                      rec.first_step[:, evaluate.OUTCOMES.index("raised")]),
         **({"instruction_swap": swap_statistics(rec.swap)} if swap_instruction else {}),
         "live_steps_per_episode": float(rec.live.sum(axis=1).mean()),
         # per outcome, per episode (the evaluator's order): control steps run when it first held, -1 never
@@ -338,6 +393,10 @@ def _identity(policy, num_steps: int | None = None) -> dict:
 
 def _fmt(x) -> str:
     return "—" if x is None else f"{x:.3f}"
+
+
+def _pct(x) -> str:
+    return "—" if x is None else f"{100 * x:.0f}%"
 
 
 def policy_name(report: dict) -> str:
@@ -456,10 +515,42 @@ def handoff_table(reports: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def contact_table(reports: list[dict]) -> str:
+    """Markdown, one row per (policy, R, noise) of the reports with `contact_statistics`
+    (no instruction swap): the episodes that reached the named object summed over the
+    reports (seeds), the rest as mean ± sample std over them."""
+    rows: dict[tuple, list[dict]] = {}
+    for r in reports:
+        if "contact" in r and "instruction_swap" not in r:
+            rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
+    head = ["policy", "suite", "R", "noise", "runs", f"reached ≤ {GRASP_M * 100:g} cm", "raised of reached",
+            "closes / episode", f"closes within {GRASP_M * 100:g} cm", f"approach steps (≤ {APPROACH_M * 100:g} cm, "
+            "before the raise) / episode", "approach command open / between / closed"]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+
+    def order(item):  # as `table`: a policy alone, then led by another for more and more chunks
+        (_, r, noise, suite), group = item
+        lead = group[0].get("lead")
+        return (policy_name({**group[0], "lead": None}), lead["policy"] if lead else "", lead["chunks"] if lead else 0,
+                r, noise, suite)
+
+    for (name, r, noise, suite), group in sorted(rows.items(), key=order):
+        c = [g["contact"] for g in group]
+        command = " / ".join(_mean_std(x["approach_command"][k] if x["approach_command"] else None for x in c)
+                             for k in ("open", "between", "closed"))
+        cells = [f"{sum(x['reached'] for x in c)} of {sum(g['episodes'] for g in group)}",
+                 _mean_std(x["raised_of_reached"] for x in c), _mean_std(x["closes_per_episode"] for x in c),
+                 _mean_std(x["closes_at_object"] for x in c), _mean_std(x["approach_steps"] for x in c), command]
+        lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' | '.join(cells)} |")
+    return "\n".join(lines)
+
+
 def report_tables(reports: list[dict]) -> str:
-    """What ``--table`` writes: `table`, then `swap_table` if any report has the swap and
-    `handoff_table` if any has a lead."""
+    """What ``--table`` writes: `table`, then `contact_table` if any report has the contact
+    figures, `swap_table` if any has the swap and `handoff_table` if any has a lead."""
     text = table(reports)
+    if any("contact" in r for r in reports):
+        text += "\n\nAt the named object:\n\n" + contact_table(reports)
     if any("instruction_swap" in r for r in reports):
         text += "\n\nInstruction swap in closed loop:\n\n" + swap_table(reports)
     if any(r.get("lead") for r in reports):
@@ -547,7 +638,11 @@ def main(argv=None) -> int:
     reach = report["reach"]
     print(f"  gripper switches per episode {j['gripper_switches_per_episode']:.1f}; named object reached within "
           f"3 cm in {100 * reach['within']['0.03']:.0f}% of episodes (median closest {100 * reach['median_m']:.1f} cm), "
-          f"another object approached closer in {100 * reach['closer_to_other']:.0f}%; wrote {path}")
+          f"another object approached closer in {100 * reach['closer_to_other']:.0f}%")
+    c = report["contact"]
+    print(f"  of the {c['reached']} episodes that reached it, {_pct(c['raised_of_reached'])} raised it; "
+          f"{c['closes_per_episode']:.1f} closes per episode, {_pct(c['closes_at_object'])} of them within "
+          f"{GRASP_M * 100:g} cm of it; wrote {path}")
     return 0
 
 

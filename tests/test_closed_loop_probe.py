@@ -39,6 +39,38 @@ def test_gripper_switches_count_crossings_of_the_band_only():
     assert probe.gripper_switches(grip, live).tolist() == [2, 0, 3]
 
 
+def test_gripper_crossings_mark_each_close_and_open_at_its_step():
+    grip = np.array([[-1.0, 0.2, 1.0, 0.9, -0.8, 1.0], [1.0, 0.0, 1.0, -1.0, -1.0, 1.0]])
+    live = np.ones_like(grip, bool)
+    live[1, 5] = False  # the close at episode 1's last step came after it ended
+    assert probe.gripper_crossings(grip, live).tolist() == [[0, 0, 1, 0, -1, 1], [0, 0, 0, -1, 0, 0]]
+
+
+def test_contact_statistics_split_closes_and_the_approach_by_distance_and_the_first_raise():
+    # Episode 0 reaches (1 cm), closes there at step 2, raises after step 3, closes again far
+    # away at step 5; episode 1 never comes within 3 cm and closes at 4 cm; episode 2 ends early.
+    grip = np.array([[-1.0, 0.0, 1.0, 1.0, -1.0, 1.0],
+                     [-1.0, -1.0, 0.2, 1.0, 1.0, 1.0],
+                     [-1.0, 1.0, -1.0, 1.0, -1.0, 1.0]])
+    distance = np.array([[0.2, 0.04, 0.01, 0.01, 0.3, 0.3],
+                         [0.2, 0.1, 0.04, 0.04, 0.1, 0.1],
+                         [0.2, 0.2, 0.2, 0.2, 0.2, 0.2]])
+    live = np.ones_like(grip, bool)
+    live[2, 2:] = False  # only its first close (step 1, 20 cm away) counts
+    stats = probe.contact_statistics(grip, live, distance, min_target=distance.min(axis=1),
+                                     first_raised=np.array([3, -1, -1]))
+    assert stats["reached"] == 1 and stats["raised_of_reached"] == 1.0
+    assert stats["closes_per_episode"] == pytest.approx(4 / 3)  # steps 2 and 5, step 3, step 1
+    assert stats["closes_at_object"] == pytest.approx(1 / 4)  # only episode 0's step 2
+    # approach (<= 5 cm, before the raise): episode 0 steps 1 and 2 (step 3 is after the raise
+    # at 3 steps run); episode 1 steps 2 and 3 (never raised)
+    assert stats["approach_steps"] == pytest.approx(4 / 3)
+    assert stats["approach_command"] == pytest.approx({"open": 0.0, "between": 0.5, "closed": 0.5})
+    none = probe.contact_statistics(grip[:1, :2] * 0 - 1, live[:1, :2], distance[:1, :2] + 1, np.array([1.0]),
+                                    np.array([-1]))
+    assert none["raised_of_reached"] is None and none["closes_at_object"] is None and none["approach_command"] is None
+
+
 def test_reach_statistics_count_closest_approaches():
     near = np.array([0.01, 0.04, 0.2, 0.03])
     other = np.array([0.05, 0.02, np.inf, 0.03])  # episode 1 came closer to another object; a tie is not closer
@@ -104,10 +136,15 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
 
     # --table pools the reports under a folder into one row per (policy, R, noise).
     assert probe.main(["--table", str(tmp_path)]) == 0
-    text = (tmp_path / "closed_loop.md").read_text()
-    row = [line for line in text.splitlines() if line.startswith(f"| {probe.policy_name(report)} | spatial | 10 | fresh | 1 |")]
+    main_table, contact_table = (tmp_path / "closed_loop.md").read_text().split("\n\nAt the named object:\n\n")
+    start = f"| {probe.policy_name(report)} | spatial | 10 | fresh | 1 |"
+    row = [line for line in main_table.splitlines() if line.startswith(start)]
     o = report["outcomes"]
     assert len(row) == 1 and f"{o['successes']} / {o['moved']} / {o['raised']} / {o['other_raised']} of 10" in row[0]
+    row = [line for line in contact_table.splitlines() if line.startswith(start)]
+    c = report["contact"]
+    assert len(row) == 1 and row[0].startswith(f"{start} {c['reached']} of 10 |")
+    assert f"| {c['closes_per_episode']:.2f} |" in row[0]
     with pytest.raises(SystemExit):
         probe.main(["--table", str(tmp_path / "empty")])
 
@@ -131,6 +168,17 @@ def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_o
     moved = evaluate.OUTCOMES.index("moved")
     assert np.all((0 < rec.first_step[:, moved]) & (rec.first_step[:, moved] <= rec.first_step[:, 0]))
     assert np.all(near < 0.03) and np.all(near < other)
+    # the demonstrator closes once, at its cube (the push too: it pushes with closed fingers),
+    # and raises both cubes it places (a push need not raise its cube)
+    contact = probe.contact_statistics(actions[..., 6], live, rec.target_distance, near,
+                                       rec.first_step[:, evaluate.OUTCOMES.index("raised")])
+    assert contact["reached"] == 3 and contact["closes_per_episode"] == 1.0 and contact["closes_at_object"] == 1.0
+    assert contact["raised_of_reached"] >= 2 / 3
+    # distances at command time: the start's first, the closest of them one step behind the
+    # closest approach after a step (so never closer than it, and within a step of it)
+    assert rec.target_distance.shape == live.shape and np.all(rec.target_distance[:, 0] > 0.1)
+    closest = np.where(live, rec.target_distance, np.inf).min(axis=1)
+    assert np.all(closest >= near - 1e-9) and np.all(closest < 0.03)
     with pytest.raises(ValueError, match="within 1..1"):
         probe.probe_rollout(suite, None, task_ids, flat, keys, replan_steps=5)
     with pytest.raises(ValueError, match="replan_steps 1"):
