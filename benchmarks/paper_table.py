@@ -212,8 +212,25 @@ def append_results(path: pathlib.Path, records: list[dict]) -> None:
             f.write(json.dumps(r) + "\n")
 
 
-def done_cells(records: list[dict], budget: str) -> set[tuple[str, int]]:
-    return {(r["cell"], r["seed"]) for r in records if r["budget"] == budget}
+def record_demonstrator(record: dict) -> int:
+    """The scripted demonstrator version whose demos a record's run learned from; records
+    from before it was recorded (session 30) all learned from version 1's."""
+    return int(record.get("demonstrator", 1))
+
+
+def done_cells(records: list[dict], budget: str, demonstrator: int) -> set[tuple[str, int]]:
+    """The (cell, seed) pairs recorded for ``budget`` from ``demonstrator``'s demos."""
+    return {(r["cell"], r["seed"]) for r in records
+            if r["budget"] == budget and record_demonstrator(r) == demonstrator}
+
+
+def demonstrator_of(run: pathlib.Path) -> int:
+    """The demonstrator version of the dataset a run trained on (its config.json's
+    data.path); 1 where the dataset records none (generated before versions were recorded)."""
+    from driftjax.data.lerobot import read_info, source_of
+
+    data = json.loads((run / "config.json").read_text())["data"]["path"]
+    return int((source_of(read_info(data)) or {}).get("demonstrator", 1))
 
 
 # --------------------------------------------------------------------------------------
@@ -244,11 +261,15 @@ def cell_config(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, keep_
 
 
 def data_dir(runs_dir: pathlib.Path, budget: str) -> pathlib.Path:
-    """The demo dataset's directory: named by what it holds, so budgets that differ only in
-    training share one dataset (generating it is minutes on a fresh GPU machine)."""
+    """The demo dataset's directory: named by what it holds (the demonstrator's version
+    too), so budgets that differ only in training share one dataset (generating it is
+    minutes on a fresh GPU machine) and another demonstrator's never passes for today's."""
+    from driftjax.envs.expert import DEMONSTRATOR_VERSION
+
     o = BUDGETS[budget]["overrides"]
     suites = o["data.generate_suites"].replace(",", "+")
-    return runs_dir / f"data-{suites}-{o['model.image_size']}px-{o['data.generate_episodes_per_task']}demos"
+    return runs_dir / (f"data-{suites}-{o['model.image_size']}px-{o['data.generate_episodes_per_task']}demos"
+                       f"-d{DEMONSTRATOR_VERSION}")
 
 
 def run_dir(runs_dir: pathlib.Path, budget: str, cell: str, seed: int) -> pathlib.Path:
@@ -293,12 +314,16 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
 
     from driftjax import evaluate
     from driftjax.compile_cache import enable_compilation_cache
+    from driftjax.envs.expert import DEMONSTRATOR_VERSION
     from driftjax.train import train
 
     enable_compilation_cache()
     config = cell_config(budget, cell, seed, runs_dir, keep_every)
     rd = pathlib.Path(config.run_dir)
     resumed_from = latest_step(rd) if CELLS[cell].trains else None
+    if resumed_from is not None and demonstrator_of(rd) != DEMONSTRATOR_VERSION:
+        raise SystemExit(f"{rd} was trained on demonstrator {demonstrator_of(rd)}'s demos, not today's "
+                         f"{DEMONSTRATOR_VERSION}: delete it (or pass another --runs-dir) to train the cell afresh")
     t0 = time.time()
     if not CELLS[cell].trains:
         metrics = {}
@@ -320,6 +345,8 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
         records.append({
             "budget": budget, "cell": cell, "row": row.name, "seed": seed, "nfe": row.nfe,
             "device": jax.devices()[0].device_kind,
+            # whose demos it learned from (a random policy learns from none: today's)
+            "demonstrator": demonstrator_of(rd) if CELLS[cell].trains else DEMONSTRATOR_VERSION,
             "train_steps": int(config.train.steps) if CELLS[cell].trains else 0,
             "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - t1, 1),
             "resumed_from_step": resumed_from,  # train_seconds covers only the steps after it
@@ -378,13 +405,17 @@ def run_grid(args) -> int:
     budget = args.budget
     seeds = [int(s) for s in args.seeds.split(",")]
     wanted = [(c, s) for s in seeds for c in cell_names(args.cells)]
-    done = done_cells(read_results(results_path), budget)
+    from driftjax.envs.expert import DEMONSTRATOR_VERSION
+
+    done = done_cells(read_results(results_path), budget, DEMONSTRATOR_VERSION)
     todo = [(c, s) for c, s in wanted if (c, s) not in done]
     # A child cell needs its parent's checkpoint on this machine: retrain the parent (as a
     # repeat run, recorded but not used by the tables) if it was recorded elsewhere.
     for c, s in list(todo):
         parent = CELLS[c].parent
-        if parent and (parent, s) not in todo and not is_trained(run_dir(runs_dir, budget, parent, s), budget):
+        parent_dir = parent and run_dir(runs_dir, budget, parent, s)
+        if parent and (parent, s) not in todo and not (is_trained(parent_dir, budget)
+                                                       and demonstrator_of(parent_dir) == DEMONSTRATOR_VERSION):
             todo.insert(0, (parent, s))
     # Parents first (others wait on them), then by seed, so a partial run completes seeds.
     todo.sort(key=lambda cs: (cs[1], CELLS[cs[0]].parent is not None))
@@ -499,18 +530,21 @@ def fmt_pct(values: list[float]) -> str:
     return f"{m:.1f}" if s is None else f"{m:.1f} ± {s:.1f}"
 
 
-def aggregate(records: list[dict], budget: str) -> dict[str, dict]:
+def aggregate(records: list[dict], budget: str, demonstrator: int | None = None) -> dict[str, dict]:
     """Per row: seeds, per suite/overall the list of success rates (one per seed), and
     "raised": the overall rate of episodes that raised the task's object (seeds whose record
     has it; results from before the milestone existed lack it).
 
     The first record of a (row, seed) counts; repeats (a parent retrained on another
-    machine so its children could start) are ignored.
+    machine so its children could start) are ignored. ``demonstrator``: only records whose
+    runs learned from that demonstrator version's demos (None: all; never mix two in a table).
     """
     rows: dict[str, dict] = {}
     seen = set()
     for r in records:
         if r["budget"] != budget or r.get("repeat") or (r["row"], r["seed"]) in seen:
+            continue
+        if demonstrator is not None and record_demonstrator(r) != demonstrator:
             continue
         seen.add((r["row"], r["seed"]))
         entry = rows.setdefault(r["row"], {"seeds": [], "nfe": r["nfe"], "overall": [], "raised": [],
@@ -588,9 +622,12 @@ BEGIN, END = "<!-- paper-table:begin -->", "<!-- paper-table:end -->"
 
 def make_tables(args) -> int:
     records = read_results(pathlib.Path(args.results))
-    agg = aggregate(records, args.budget)
+    versions = sorted({record_demonstrator(r) for r in records if r["budget"] == args.budget})
+    demonstrator = args.demonstrator if args.demonstrator is not None else max(versions, default=None)
+    agg = aggregate(records, args.budget, demonstrator)
     if not agg:
-        raise SystemExit(f"no results for budget {args.budget!r} in {args.results}")
+        raise SystemExit(f"no results for budget {args.budget!r} (demonstrator {demonstrator}) in {args.results}")
+    others = sum(r["budget"] == args.budget and record_demonstrator(r) != demonstrator for r in records)
     latency = json.loads(pathlib.Path(args.latency).read_text()) if args.latency else None
     out, chart = pathlib.Path(args.out), pathlib.Path(args.chart).resolve()
     devices = sorted(set().union(*(e["devices"] for e in agg.values())))
@@ -601,7 +638,9 @@ def make_tables(args) -> int:
         f"{o['data.generate_episodes_per_task']} demos per task ({o['data.generate_suites']} suites), "
         f"{o['train.steps']} steps at batch {o['train.batch_size']}, G = {o['drift.num_siblings']}, lr {o['train.lr']}, "
         f"{b['episodes_per_task']} evaluation episodes per task per seed. Trained and evaluated on: "
-        f"{', '.join(devices)}."
+        f"{', '.join(devices)}. Demonstrations by the scripted demonstrator of version {demonstrator} "
+        f"(driftjax/envs/expert.py)" + (f"; {others} record(s) of this budget from another version's demos "
+                                        "are left out." if others else ".")
     )
     lat_line = ""
     if latency:
@@ -658,6 +697,9 @@ def main(argv=None) -> int:
     t.add_argument("--latency", default=None, help="latency.json from benchmarks/latency.py --methods ...")
     t.add_argument("--out", default="docs/results.md")
     t.add_argument("--chart", default="docs/images/paper_results.png", help="bar chart PNG path")
+    t.add_argument("--demonstrator", type=int, default=None,
+                   help="tabulate only runs that learned from this demonstrator version's demos "
+                        "(default: the newest among the budget's records)")
     d = sub.add_parser("_data")
     d.add_argument("--budget", required=True)
     d.add_argument("--runs-dir", required=True)

@@ -312,6 +312,8 @@ def prepare_data(config, image_size: int):
     ``<name>.partial-<pid>-*`` directory behind; nothing reads it, and it is safe to delete.
     """
     path = pathlib.Path(config.data.path or default_demo_path(config, image_size))
+    if (path / "meta" / "info.json").is_file() and config.data.generate:
+        warn_if_other_demonstrator(path)
     if (path / "meta" / "info.json").is_file() or not config.data.generate:
         return path
     import shutil  # noqa: PLC0415
@@ -337,12 +339,33 @@ def prepare_data(config, image_size: int):
     return path
 
 
+def warn_if_other_demonstrator(path: pathlib.Path) -> str | None:
+    """Says so (and returns the warning) when the dataset at ``path``, which a run asked to
+    generate there, holds another demonstrator's demos than today's: one that records an
+    older version, or none (written before datasets recorded it). The run goes on with it
+    (it may be meant: reproducing an older result); deleting it regenerates."""
+    from driftjax.data.lerobot import read_info, source_of  # noqa: PLC0415
+    from driftjax.envs.expert import DEMONSTRATOR_VERSION  # noqa: PLC0415 (heavy: MJX)
+
+    source = source_of(read_info(path)) or {}
+    found = source.get("demonstrator")
+    if found == DEMONSTRATOR_VERSION:
+        return None
+    what = f"demonstrator {found}" if found is not None else "no demonstrator version (older than version 2)"
+    message = (f"warning: the dataset {path} records {what}, not today's {DEMONSTRATOR_VERSION} "
+               f"(driftjax/envs/expert.py says what changed); training on it as it is. Delete it to "
+               f"regenerate, or point data.path elsewhere.")
+    print(message, flush=True)
+    return message
+
+
 def _generate_demos(config, root: pathlib.Path, suites: tuple, image_size: int, backend: str) -> None:
     """Writes the scripted demonstrations of ``suites`` into one LeRobot dataset at ``root``."""
     from driftjax.data import LeRobotWriter  # noqa: PLC0415
     from driftjax.envs import generate, tabletop  # noqa: PLC0415 (heavy: MJX)
 
-    writer = LeRobotWriter(root, fps=tabletop.CONTROL_HZ, features=generate.features((image_size, image_size)), robot_type="panda")
+    writer = LeRobotWriter(root, fps=tabletop.CONTROL_HZ, features=generate.features((image_size, image_size)), robot_type="panda",
+                           source=generate.source())
     shared = _SharedWriter(writer)
     compiled = {}
     if backend == "mjx" and len(suites) > 1:

@@ -92,6 +92,22 @@ def test_lerobot_naming_round_trip(tmp_path):
     assert ds.numeric("observation.state").shape == (9, 8) and ds.numeric("action").shape == (9, 7)
 
 
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_the_writer_records_its_source_and_only_when_given(tmp_path, version):
+    from driftjax.data.lerobot import read_info, source_of
+
+    feats = synthetic_features("libero", image_size=8)
+    frames = synthetic_episode(np.random.default_rng(0), 4, feats)
+    for name, source in (("with", {"generator": "test", "demonstrator": 7}), ("without", None)):
+        with LeRobotWriter(tmp_path / name, fps=10, features=feats, robot_type="panda", version=version,
+                           source=source) as w:
+            w.add_episode(frames, "t")
+        assert source_of(read_info(tmp_path / name)) == source
+        assert LeRobotDataset(tmp_path / name).num_frames == 4  # readers ignore the extra key
+    with pytest.raises(TypeError):  # not JSON-able: refused when the writer is made, not at close
+        LeRobotWriter(tmp_path / "bad", fps=10, features=feats, robot_type="panda", source={"f": object()})
+
+
 def test_writer_rejects_bad_frames(tmp_path):
     feats = synthetic_features("libero", image_size=8)
     w = LeRobotWriter(tmp_path / "ds", fps=10, features=feats, robot_type="panda")

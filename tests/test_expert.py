@@ -23,6 +23,28 @@ def test_expert_solves_task_on_mujoco_c(suite_name, task):
   assert (steps < suite.max_steps).all()
 
 
+@pytest.mark.parametrize("suite_name,task_name", [("goal", "push_blue_cube_to_zone"),
+                                                 ("long", "push_blue_to_zone_red_on_plate")])
+def test_a_push_that_is_the_first_goal_is_pushed_not_carried(suite_name, task_name):
+  """Demonstrator version 1 began every task with the pick-and-place approach, so a task
+  whose first goal is a push was demonstrated by carrying the cube there; it must push it
+  along the table (never lifted), and still succeed."""
+  suite = tt.make_suite(suite_name)
+  task = [t.name for t in suite.tasks].index(task_name)
+  es = ex.expert_init(suite, jax.random.key(0), task, None)
+  assert int(es["phase"]) == ex.PUSH_PRE
+  assert int(ex.expert_init(suite, jax.random.key(0), 0, None)["phase"]) == ex.VIA  # a pick-and-place
+  from driftjax import evaluate
+
+  task_ids = np.full(3, task)
+  flat = {k: v[:3] for k, v in suite.init_states(task).items()}
+  keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(2), 3)))
+  outcomes, _ = evaluate.rollout_c(suite, None, task_ids, flat, keys, expert=True)
+  assert outcomes["success"].all() and outcomes["first_goal"].all() and outcomes["moved"].all()
+  assert not outcomes["raised"].any()  # pushed, not carried
+  assert ex.DEMONSTRATOR_VERSION >= 2
+
+
 def test_expert_modes_differ_between_episodes():
   suite = tt.make_suite("spatial")
   keys = jax.random.split(jax.random.key(0), 64)

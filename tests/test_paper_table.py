@@ -93,6 +93,25 @@ def test_aggregate_mean_and_sample_std_over_seeds():
     assert "none yet" in next(line for line in lines if line.startswith("| MeanFlow"))
 
 
+def test_records_of_another_demonstrators_demos_are_neither_done_nor_mixed_into_a_table():
+    old = _record("flow-10", 42, [0.1] * 4, cell="flow")  # no "demonstrator": recorded before it was
+    new = _record("flow-10", 43, [0.3] * 4, cell="flow", demonstrator=2)
+    records = [old, new, _record("flow-10", 42, [0.5] * 4, cell="flow", demonstrator=2)]
+    assert pt.record_demonstrator(old) == 1 and pt.record_demonstrator(new) == 2
+    assert pt.done_cells(records, "gpu", 2) == {("flow", 42), ("flow", 43)}
+    assert pt.done_cells(records[:2], "gpu", 2) == {("flow", 43)}  # seed 42's only record is version 1's
+    assert pt.done_cells(records, "gpu", 1) == {("flow", 42)}
+    assert pt.aggregate(records, "gpu", 2)["flow-10"]["overall"] == pytest.approx([0.3, 0.5])
+    assert pt.aggregate(records, "gpu", 1)["flow-10"]["overall"] == pytest.approx([0.1])
+    assert pt.aggregate(records, "gpu")["flow-10"]["overall"] == pytest.approx([0.1, 0.3])  # all: first per seed
+
+
+def test_the_demo_dataset_is_named_by_its_demonstrator(tmp_path):
+    from driftjax.envs.expert import DEMONSTRATOR_VERSION
+
+    assert pt.data_dir(tmp_path, "gpu").name.endswith(f"demos-d{DEMONSTRATOR_VERSION}")
+
+
 def test_latency_column_reads_benchmarks_latency_json():
     latency = {"runs": [{"drift": {"total": {"median_ms": 1.234}}, "flow10": {"total": {"median_ms": 9.5}}}]}
     assert pt.latency_ms(latency, "drift") == "1.23"
@@ -130,12 +149,20 @@ def test_cell_trains_fresh_resumes_or_only_evaluates(saved, expect_train, expect
                         lambda config, resume=False: calls.append(resume) or {"metrics": {"loss": 0.5}})
     report = {"overall": {"rate": 0.0}, "suites": [{"suite": "spatial", "rate": 0.0, "successes": 0, "episodes": 10}]}
     monkeypatch.setattr(driftjax.evaluate, "evaluate_run", lambda *a, **k: report)
+    from driftjax.envs.expert import DEMONSTRATOR_VERSION
+
+    monkeypatch.setattr(pt, "demonstrator_of", lambda run: DEMONSTRATOR_VERSION)  # no dataset here
     out = tmp_path / "cell.json"
     pt.child_cell("cpu", "drift-pdtd", 42, runs, out)
     record, = json.loads(out.read_text())
     assert calls == ([expect_resume] if expect_train else [])
     assert record["resumed_from_step"] == saved
     assert record["final_metrics"] == ({"loss": 0.5} if expect_train else {"step": 20, "loss": 1.5})
+    assert record["demonstrator"] == DEMONSTRATOR_VERSION
+    if saved is not None:  # a checkpoint trained on another demonstrator's demos is never continued
+        monkeypatch.setattr(pt, "demonstrator_of", lambda run: DEMONSTRATOR_VERSION - 1)
+        with pytest.raises(SystemExit, match="trained on demonstrator"):
+            pt.child_cell("cpu", "drift-pdtd", 42, runs, out)
 
 
 def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
@@ -149,7 +176,12 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     records = [json.loads(line) for line in results.read_text().splitlines()]
     assert sorted(r["row"] for r in records) == ["flow-1", "flow-10", "warm-start"]
+    from driftjax.data.lerobot import read_info, source_of
+    from driftjax.envs.expert import DEMONSTRATOR_VERSION
+
+    assert source_of(read_info(pt.data_dir(runs, "cpu")))["demonstrator"] == DEMONSTRATOR_VERSION
     for r in records:
+        assert r["demonstrator"] == DEMONSTRATOR_VERSION and pt.demonstrator_of(runs / f"cpu-{r['cell']}-s42") == r["demonstrator"]
         assert r["budget"] == "cpu" and r["seed"] == 42 and r["train_steps"] == 20
         assert set(r["suites"]) == {"spatial"} and r["suites"]["spatial"]["episodes"] == 10
         assert 0.0 <= r["overall"]["rate"] <= 1.0
@@ -168,6 +200,7 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     text = doc.read_text()
     assert "intro stays" in text and "analysis stays" in text and "\nold\n" not in text
     assert "pi0.5 (flow matching, 10 steps)" in text and "Warm-start" in text
+    assert f"demonstrator of version {DEMONSTRATOR_VERSION} (driftjax/envs/expert.py)." in text
     assert "](chart.png)" in text and chart.stat().st_size > 1000
 
     # benchmarks/chunk_diagnostics.py on the trained flow checkpoint (its own training data).

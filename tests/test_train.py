@@ -140,6 +140,30 @@ def test_runs_generating_the_same_dataset_at_once_never_share_files(tmp_path, mo
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demos"]  # no partial copy left behind
 
 
+def test_a_dataset_of_another_demonstrator_is_used_with_a_warning(tmp_path, capsys):
+    """A run asked to generate demos where a dataset already lies uses it, but says so when
+    that dataset records another demonstrator version, or none (made before the record)."""
+    from driftjax.data import LeRobotWriter
+    from driftjax.data.synthetic import synthetic_episode, synthetic_features
+    from driftjax.envs.expert import DEMONSTRATOR_VERSION
+
+    feats = synthetic_features("libero", image_size=8)
+    frames = synthetic_episode(np.random.default_rng(0), 4, feats)
+    for name, source, warned in (("old", {"demonstrator": DEMONSTRATOR_VERSION - 1}, True), ("unrecorded", None, True),
+                                 ("today", {"demonstrator": DEMONSTRATOR_VERSION}, False)):
+        with LeRobotWriter(tmp_path / name, fps=10, features=feats, robot_type="panda", source=source) as w:
+            w.add_episode(frames, "t")
+        assert train.prepare_data(_demo_config(tmp_path / name), 32) == tmp_path / name  # used as it is
+        out = capsys.readouterr().out
+        assert ("warning: the dataset" in out) == warned, (name, out)
+        if warned:
+            assert str(tmp_path / name) in out and f"not today's {DEMONSTRATOR_VERSION}" in out
+    config = _demo_config(tmp_path / "old")
+    config.data.generate = False  # a dataset the run was only told to read: nothing to say
+    train.prepare_data(config, 32)
+    assert capsys.readouterr().out == ""
+
+
 def test_an_interrupted_generation_leaves_no_dataset_behind(tmp_path, monkeypatch):
     def failing_generate(config, root, suites, image_size, backend):
         (root / "meta").mkdir()

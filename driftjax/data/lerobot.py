@@ -50,6 +50,15 @@ V30_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V30_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 V30_EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 
+SOURCE_KEY = "driftjax_source"  # info.json: what produced the dataset (`LeRobotWriter`'s ``source``)
+
+
+def source_of(info: Mapping[str, Any]) -> dict | None:
+    """The ``source`` record a `LeRobotWriter` wrote into a dataset's info.json, or None
+    (a dataset from elsewhere, or one written before the record existed)."""
+    return info.get(SOURCE_KEY)
+
+
 # Columns LeRobot adds to every frame, with their feature entries in info.json.
 STANDARD_FEATURES: dict[str, dict[str, Any]] = {
     "timestamp": {"dtype": "float32", "shape": [1], "names": None},
@@ -185,6 +194,9 @@ class LeRobotWriter:
       robot_type: free text recorded in info.json (e.g. "panda").
       version: "v2.1" (one parquet file per episode) or "v3.0" (one file for all episodes).
       encode_threads: threads encoding PNGs (Pillow releases the GIL while encoding).
+      source: optional JSON-able record of what produced the data, written to info.json
+        under "driftjax_source" (LeRobot ignores keys it does not know); the tabletop
+        generator records its demonstrator's version there (`source_of`).
 
     Usage: `w.add_episode({"image": (T,H,W,3) uint8, "state": (T,8) float32, ...}, task)`
     for each episode, then `w.close()` (or use it as a context manager) to write meta/.
@@ -199,6 +211,7 @@ class LeRobotWriter:
         robot_type: str,
         version: str = V21,
         encode_threads: int = 4,
+        source: Mapping[str, Any] | None = None,
     ):
         if version not in (V21, V30):
             raise ValueError(f"version must be {V21!r} or {V30!r}, got {version!r}")
@@ -206,6 +219,7 @@ class LeRobotWriter:
         if (self.root / "meta" / "info.json").exists():
             raise FileExistsError(f"{self.root} already holds a dataset (meta/info.json)")
         self.fps, self.robot_type, self.version = int(fps), str(robot_type), version
+        self.source = None if source is None else json.loads(json.dumps(dict(source)))  # fails now if not JSON-able
         self.features: dict[str, dict[str, Any]] = {}
         for key, spec in features.items():
             if key in STANDARD_FEATURES:
@@ -367,6 +381,8 @@ class LeRobotWriter:
         for key, spec in STANDARD_FEATURES.items():
             feats[key] = dict(spec)
         info["features"] = feats
+        if self.source is not None:
+            info[SOURCE_KEY] = self.source
         return info
 
     def close(self) -> Path:

@@ -31,6 +31,12 @@ from driftjax.envs import tasks as tk
 VIA, ABOVE, DESCEND, CLOSE, LIFT, CARRY_VIA, CARRY, LOWER, RELEASE, RETREAT, DONE = range(11)
 PUSH_PRE, PUSH_DOWN, PUSH_GO, PUSH_BACK = 11, 12, 13, 14
 NUM_PHASES = 15
+# Bumped whenever the demonstrations change; generated datasets record it (meta/info.json,
+# "driftjax_source") so results can say which demonstrator they learned from.
+#   1: until session 30 a task whose first goal is a push began with the pick-and-place
+#      approach, so "push the blue cube into the yellow zone" was demonstrated as a place;
+#   2: every skill starts with its own first phase (a push is pushed).
+DEMONSTRATOR_VERSION = 2
 PHASE_TIMEOUT = 45  # control steps before a phase gives up waiting and moves on
 
 
@@ -47,11 +53,14 @@ def expert_init(suite: tt.Suite, key: jax.Array, task_id: jax.Array, state: tt.T
   """
   del state
   ks = jax.random.split(key, 12)
+  # The first skill is the first goal's: a push starts behind the object, every other kind
+  # with the approach (a later stage picks its own first phase in `expert_act`).
+  first_kind = jnp.asarray(suite.goals)[jnp.asarray(task_id, jnp.int32), 0, 0]
   u = lambda k, shape=(2,), lo=0.0, hi=1.0: jax.random.uniform(k, shape, minval=lo, maxval=hi)
   via_side = jax.random.randint(ks[0], (2,), -1, 2)  # -1 / 0 / +1
   arc_side = jax.random.randint(ks[1], (2,), -1, 2)
   return {
-      "phase": jnp.zeros((), jnp.int32),
+      "phase": jnp.where(first_kind == tk.PUSH, PUSH_PRE, VIA).astype(jnp.int32),
       "stage": jnp.zeros((), jnp.int32),
       "timer": jnp.zeros((), jnp.int32),
       "anchor": jnp.zeros((2,), jnp.float32),

@@ -36,6 +36,12 @@ def features(image_size: tuple[int, int]) -> dict:
   }
 
 
+def source() -> dict:
+  """What a generated dataset records about its making (info.json, "driftjax_source"): the
+  scripted demonstrator's version, which changes whenever its demonstrations do."""
+  return {"generator": "driftjax.envs.generate", "demonstrator": ex.DEMONSTRATOR_VERSION}
+
+
 def _make_rollout(suite: tt.Suite, num_steps: int, images: bool):
   return jax.jit(lambda t, i, k: ex.rollout(suite, t, i, k, num_steps, images=images))
 
@@ -95,7 +101,7 @@ def generate_suite(suite_name: str, episodes_per_task: int, out: str, *, image_s
     from driftjax.data.lerobot import LeRobotWriter
 
     writer_factory = lambda root: LeRobotWriter(root, fps=tt.CONTROL_HZ, features=features(suite.image_size),
-                                                 robot_type="panda")
+                                                 robot_type="panda", source=source())
   writer = writer_factory(out)
   rollout = _make_rollout(suite, suite.max_steps, images=True) if backend == "mjx" else None
   sample = jax.jit(jax.vmap(suite.sample_init))
