@@ -517,8 +517,8 @@ def handoff_table(reports: list[dict]) -> str:
 
 def contact_table(reports: list[dict]) -> str:
     """Markdown, one row per (policy, R, noise) of the reports with `contact_statistics`
-    (no instruction swap): the episodes that reached the named object summed over the
-    reports (seeds), the rest as mean ± sample std over them."""
+    (no instruction swap): the episodes that reached the named object, and of those the ones
+    that raised it, summed over the reports (seeds); the rest as mean ± sample std over them."""
     rows: dict[tuple, list[dict]] = {}
     for r in reports:
         if "contact" in r and "instruction_swap" not in r:
@@ -538,8 +538,10 @@ def contact_table(reports: list[dict]) -> str:
         c = [g["contact"] for g in group]
         command = " / ".join(_mean_std(x["approach_command"][k] if x["approach_command"] else None for x in c)
                              for k in ("open", "between", "closed"))
-        cells = [f"{sum(x['reached'] for x in c)} of {sum(g['episodes'] for g in group)}",
-                 _mean_std(x["raised_of_reached"] for x in c), _mean_std(x["closes_per_episode"] for x in c),
+        reached = sum(x["reached"] for x in c)
+        raised = sum(round(x["raised_of_reached"] * x["reached"]) for x in c if x["reached"])
+        cells = [f"{reached} of {sum(g['episodes'] for g in group)}",
+                 f"{raised} ({raised / reached:.2f})" if reached else "—", _mean_std(x["closes_per_episode"] for x in c),
                  _mean_std(x["closes_at_object"] for x in c), _mean_std(x["approach_steps"] for x in c), command]
         lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' | '.join(cells)} |")
     return "\n".join(lines)

@@ -143,7 +143,8 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     assert len(row) == 1 and f"{o['successes']} / {o['moved']} / {o['raised']} / {o['other_raised']} of 10" in row[0]
     row = [line for line in contact_table.splitlines() if line.startswith(start)]
     c = report["contact"]
-    assert len(row) == 1 and row[0].startswith(f"{start} {c['reached']} of 10 |")
+    raised = "—" if not c["reached"] else f"{round(c['raised_of_reached'] * c['reached'])} ({c['raised_of_reached']:.2f})"
+    assert len(row) == 1 and row[0].startswith(f"{start} {c['reached']} of 10 | {raised} |")
     assert f"| {c['closes_per_episode']:.2f} |" in row[0]
     with pytest.raises(SystemExit):
         probe.main(["--table", str(tmp_path / "empty")])
@@ -168,17 +169,17 @@ def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_o
     moved = evaluate.OUTCOMES.index("moved")
     assert np.all((0 < rec.first_step[:, moved]) & (rec.first_step[:, moved] <= rec.first_step[:, 0]))
     assert np.all(near < 0.03) and np.all(near < other)
-    # the demonstrator closes once, at its cube (the push too: it pushes with closed fingers),
-    # and raises both cubes it places (a push need not raise its cube)
+    # the demonstrator closes once, at its cube, to place it, and raises it; the push keeps
+    # its fingers closed from the first step (no crossing) and slides its cube, never raised
     contact = probe.contact_statistics(actions[..., 6], live, rec.target_distance, near,
                                        rec.first_step[:, evaluate.OUTCOMES.index("raised")])
-    assert contact["reached"] == 3 and contact["closes_per_episode"] == 1.0 and contact["closes_at_object"] == 1.0
-    assert contact["raised_of_reached"] >= 2 / 3
+    assert contact["reached"] == 3 and contact["closes_at_object"] == 1.0
+    assert contact["closes_per_episode"] == pytest.approx(2 / 3) and contact["raised_of_reached"] == pytest.approx(2 / 3)
     # distances at command time: the start's first, the closest of them one step behind the
     # closest approach after a step (so never closer than it, and within a step of it)
     assert rec.target_distance.shape == live.shape and np.all(rec.target_distance[:, 0] > 0.1)
     closest = np.where(live, rec.target_distance, np.inf).min(axis=1)
-    assert np.all(closest >= near - 1e-9) and np.all(closest < 0.03)
+    assert np.all(closest >= near - 1e-9) and np.all(closest < near + 0.005)
     with pytest.raises(ValueError, match="within 1..1"):
         probe.probe_rollout(suite, None, task_ids, flat, keys, replan_steps=5)
     with pytest.raises(ValueError, match="replan_steps 1"):
