@@ -273,7 +273,7 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
         live[:, t] = (t < budgets) & ~reached[:, 0]
         target_distance[:, t] = np.linalg.norm(priv["pos"][np.arange(n), target] - priv["eef"], axis=-1)
         if rpolicy is None:
-            a, es = expert_act(es, sim.privileged())
+            a, es = expert_act(es, priv)  # the state now, read after the last step
             chunk = np.asarray(a)[:, None]
         elif t % replan_steps == 0:
             imgs = render(sim)
