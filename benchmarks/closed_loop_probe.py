@@ -160,11 +160,14 @@ GRASP_M, APPROACH_M = REACH_M  # a close within GRASP_M is at the object; APPROA
 def reach_statistics(min_target: np.ndarray, min_other: np.ndarray) -> dict:
     """Per-episode closest approaches (N,) in metres (``min_other`` inf where the scene has
     no other movable object) -> median to the named object, the fraction of episodes within
-    each of ``REACH_M`` of it, and the fraction that came closer to another object than to it."""
+    each of ``REACH_M`` of it, the fraction that came closer to another object than to it,
+    and "closest_m": each episode's closest approach to it, so other outcomes can be split by
+    it (`contact_table`'s moved without reaching)."""
     min_target, min_other = np.asarray(min_target, np.float64), np.asarray(min_other, np.float64)
     return {"median_m": float(np.median(min_target)),
             "within": {f"{r:g}": float((min_target <= r).mean()) for r in REACH_M},
-            "closer_to_other": float((min_other < min_target).mean())}
+            "closer_to_other": float((min_other < min_target).mean()),
+            "closest_m": min_target.tolist()}
 
 
 def contact_statistics(grip: np.ndarray, live: np.ndarray, distance: np.ndarray, min_target: np.ndarray,
@@ -515,16 +518,27 @@ def handoff_table(reports: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _moved_not_reached(group: list[dict]) -> str:
+    """The episodes of the reports that moved the named object but never came within GRASP_M
+    of it, summed ("—" unless every report has per-episode closest approaches)."""
+    if not all("closest_m" in g["reach"] and "first_step" in g for g in group):
+        return "—"
+    return str(sum(int(((np.asarray(g["first_step"]["moved"]) > 0) & (np.asarray(g["reach"]["closest_m"]) > GRASP_M)).sum())
+                   for g in group))
+
+
 def contact_table(reports: list[dict]) -> str:
     """Markdown, one row per (policy, R, noise) of the reports with `contact_statistics`
-    (no instruction swap): the episodes that reached the named object, and of those the ones
-    that raised it, summed over the reports (seeds); the rest as mean ± sample std over them."""
+    (no instruction swap): the episodes that reached the named object, of those the ones
+    that raised it, and the episodes that moved it without reaching it (pushed or knocked
+    from further than GRASP_M; where the report has per-episode closest approaches), summed
+    over the reports (seeds); the rest as mean ± sample std over them."""
     rows: dict[tuple, list[dict]] = {}
     for r in reports:
         if "contact" in r and "instruction_swap" not in r:
             rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
     head = ["policy", "suite", "R", "noise", "runs", f"reached ≤ {GRASP_M * 100:g} cm", "raised of reached",
-            "closes / episode", f"closes within {GRASP_M * 100:g} cm", f"approach steps (≤ {APPROACH_M * 100:g} cm, "
+            "moved, not reached", "closes / episode", f"closes within {GRASP_M * 100:g} cm", f"approach steps (≤ {APPROACH_M * 100:g} cm, "
             "before the raise) / episode", "approach command open / between / closed"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
 
@@ -541,7 +555,8 @@ def contact_table(reports: list[dict]) -> str:
         reached = sum(x["reached"] for x in c)
         raised = sum(round(x["raised_of_reached"] * x["reached"]) for x in c if x["reached"])
         cells = [f"{reached} of {sum(g['episodes'] for g in group)}",
-                 f"{raised} ({raised / reached:.2f})" if reached else "—", _mean_std(x["closes_per_episode"] for x in c),
+                 f"{raised} ({raised / reached:.2f})" if reached else "—", _moved_not_reached(group),
+                 _mean_std(x["closes_per_episode"] for x in c),
                  _mean_std(x["closes_at_object"] for x in c), _mean_std(x["approach_steps"] for x in c), command]
         lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' | '.join(cells)} |")
     return "\n".join(lines)

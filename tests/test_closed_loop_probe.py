@@ -78,6 +78,7 @@ def test_reach_statistics_count_closest_approaches():
     assert stats["median_m"] == pytest.approx(0.035)
     assert stats["within"] == {"0.03": 0.5, "0.05": 0.75}
     assert stats["closer_to_other"] == 0.25
+    assert stats["closest_m"] == near.tolist()  # per episode, for splitting other outcomes by reach
 
 
 def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
@@ -144,7 +145,9 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     row = [line for line in contact_table.splitlines() if line.startswith(start)]
     c = report["contact"]
     raised = "—" if not c["reached"] else f"{round(c['raised_of_reached'] * c['reached'])} ({c['raised_of_reached']:.2f})"
-    assert len(row) == 1 and row[0].startswith(f"{start} {c['reached']} of 10 | {raised} |")
+    moved = np.asarray(report["first_step"]["moved"]) > 0
+    not_reached = int((moved & (np.asarray(report["reach"]["closest_m"]) > probe.GRASP_M)).sum())
+    assert len(row) == 1 and row[0].startswith(f"{start} {c['reached']} of 10 | {raised} | {not_reached} |")
     assert f"| {c['closes_per_episode']:.2f} |" in row[0]
     with pytest.raises(SystemExit):
         probe.main(["--table", str(tmp_path / "empty")])
