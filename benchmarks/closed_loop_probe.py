@@ -66,6 +66,7 @@ import numpy as np
 from driftjax import evaluate
 from driftjax.compile_cache import enable_compilation_cache
 from driftjax.envs import cpu_sim, make_suite
+from driftjax.envs.expert import DEMONSTRATOR_VERSION
 from driftjax.runtime import load_policy
 from cpu_study import two_proportion_z  # benchmarks/cpu_study.py, the study's z-tests
 from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
@@ -362,7 +363,8 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     return {
         "benchmark": "closed_loop_probe", "run": None if policy is None else str(run_dir),
         "step": None if policy is None else policy.step,
-        **({"method": "expert", "geometry": None, "num_steps": None} if policy is None else _identity(policy, num_steps)),
+        **({"method": "expert", "geometry": None, "num_steps": None, "demonstrator": DEMONSTRATOR_VERSION}
+           if policy is None else _identity(policy, num_steps)),
         "noise_scale": noise_scale,
         "use_ema": use_ema,
         "device": jax.devices()[0].device_kind, "backend": "c", "suite": suite_name, "seed": seed,
@@ -403,10 +405,12 @@ def _pct(x) -> str:
 
 
 def policy_name(report: dict) -> str:
-    """"flow-10", "drift-pdtd", "expert", ...: the method, with the flow steps or drifting
-    geometry; "drift-pdtd after 1 flow-10 chunk" for a report whose first chunks came from a lead."""
+    """"flow-10", "drift-pdtd", "expert (demonstrator 2)", ...: the method, with the flow steps
+    or drifting geometry (the scripted demonstrators with their version); "drift-pdtd after 1
+    flow-10 chunk" for a report whose first chunks came from a lead."""
     if report["method"] == "expert":
-        return "expert"
+        # reports from before the version was recorded (session 30) are all version 1's
+        return f"expert (demonstrator {report.get('demonstrator', 1)})"
     name = f"drift-{report['geometry']}" if report["method"] == "drift" else f"{report['method']}-{report['num_steps']}"
     lead = report.get("lead")
     if lead:

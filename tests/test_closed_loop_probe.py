@@ -183,6 +183,13 @@ def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_o
     assert rec.target_distance.shape == live.shape and np.all(rec.target_distance[:, 0] > 0.1)
     closest = np.where(live, rec.target_distance, np.inf).min(axis=1)
     assert np.all(closest >= near - 1e-9) and np.all(closest < near + 0.005)
+    # the report names the demonstrator's version (older reports lack it: version 1's)
+    from driftjax.envs.expert import DEMONSTRATOR_VERSION
+
+    report = probe.closed_loop_probe(None, suite_name="goal", episodes_per_task=1, replan_steps=1)
+    assert report["demonstrator"] == DEMONSTRATOR_VERSION and report["outcomes"]["successes"] == 10
+    assert probe.policy_name(report) == f"expert (demonstrator {DEMONSTRATOR_VERSION})"
+    assert probe.policy_name({k: v for k, v in report.items() if k != "demonstrator"}) == "expert (demonstrator 1)"
     with pytest.raises(ValueError, match="within 1..1"):
         probe.probe_rollout(suite, None, task_ids, flat, keys, replan_steps=5)
     with pytest.raises(ValueError, match="replan_steps 1"):
