@@ -426,6 +426,15 @@ def _mean_std(values) -> str:
     return f"{np.mean(values):.2f}{sd}"
 
 
+def _row_order(item):
+    """Sort key of a ``((name, R, noise, suite), reports)`` table row: a policy alone, then
+    led by another for more and more chunks."""
+    (_, r, noise, suite), group = item
+    lead = group[0].get("lead")
+    return (policy_name({**group[0], "lead": None}), lead["policy"] if lead else "", lead["chunks"] if lead else 0,
+            r, noise, suite)
+
+
 def table(reports: list[dict]) -> str:
     """Markdown, one row per (policy, R, noise): outcomes summed over the reports (seeds),
     the probe's figures (translation channels; the gripper's switches; reach, where measured)
@@ -442,13 +451,7 @@ def table(reports: list[dict]) -> str:
             "gripper switches / episode", "reached ≤ 3 cm", "closer to another object"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
 
-    def order(item):  # a policy alone, then led by another for more and more chunks
-        (_, r, noise, suite), group = item
-        lead = group[0].get("lead")
-        return (policy_name({**group[0], "lead": None}), lead["policy"] if lead else "", lead["chunks"] if lead else 0,
-                r, noise, suite)
-
-    for (name, r, noise, suite), group in sorted(rows.items(), key=order):
+    for (name, r, noise, suite), group in sorted(rows.items(), key=_row_order):
         counts = [sum(g["outcomes"][k] for g in group) for k in ("successes", *evaluate.COUNTS[:3])]
         episodes = sum(g["episodes"] for g in group)
         cells = [
@@ -546,13 +549,7 @@ def contact_table(reports: list[dict]) -> str:
             "before the raise) / episode", "approach command open / between / closed"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
 
-    def order(item):  # as `table`: a policy alone, then led by another for more and more chunks
-        (_, r, noise, suite), group = item
-        lead = group[0].get("lead")
-        return (policy_name({**group[0], "lead": None}), lead["policy"] if lead else "", lead["chunks"] if lead else 0,
-                r, noise, suite)
-
-    for (name, r, noise, suite), group in sorted(rows.items(), key=order):
+    for (name, r, noise, suite), group in sorted(rows.items(), key=_row_order):
         c = [g["contact"] for g in group]
         command = " / ".join(_mean_std(x["approach_command"][k] if x["approach_command"] else None for x in c)
                              for k in ("open", "between", "closed"))

@@ -227,10 +227,10 @@ def done_cells(records: list[dict], budget: str, demonstrator: int) -> set[tuple
 def demonstrator_of(run: pathlib.Path) -> int:
     """The demonstrator version of the dataset a run trained on (its config.json's
     data.path); 1 where the dataset records none (generated before versions were recorded)."""
-    from driftjax.data.lerobot import read_info, source_of
+    from driftjax.train import dataset_demonstrator
 
     data = json.loads((run / "config.json").read_text())["data"]["path"]
-    return int((source_of(read_info(data)) or {}).get("demonstrator", 1))
+    return int(dataset_demonstrator(data) or 1)
 
 
 # --------------------------------------------------------------------------------------
@@ -321,8 +321,8 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
     config = cell_config(budget, cell, seed, runs_dir, keep_every)
     rd = pathlib.Path(config.run_dir)
     resumed_from = latest_step(rd) if CELLS[cell].trains else None
-    if resumed_from is not None and demonstrator_of(rd) != DEMONSTRATOR_VERSION:
-        raise SystemExit(f"{rd} was trained on demonstrator {demonstrator_of(rd)}'s demos, not today's "
+    if resumed_from is not None and (found := demonstrator_of(rd)) != DEMONSTRATOR_VERSION:
+        raise SystemExit(f"{rd} was trained on demonstrator {found}'s demos, not today's "
                          f"{DEMONSTRATOR_VERSION}: delete it (or pass another --runs-dir) to train the cell afresh")
     t0 = time.time()
     if not CELLS[cell].trains:
@@ -333,6 +333,8 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
     else:  # fresh, or resumed from the checkpoint of a run cut at the deadline
         metrics = train(config, resume=resumed_from is not None).get("metrics") or last_metrics(rd)
     train_s = time.time() - t0
+    # whose demos it learned from (a random policy learns from none: today's)
+    demonstrator = demonstrator_of(rd) if CELLS[cell].trains else DEMONSTRATOR_VERSION
     records = []
     for row in CELLS[cell].rows:
         t1 = time.time()
@@ -345,8 +347,7 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
         records.append({
             "budget": budget, "cell": cell, "row": row.name, "seed": seed, "nfe": row.nfe,
             "device": jax.devices()[0].device_kind,
-            # whose demos it learned from (a random policy learns from none: today's)
-            "demonstrator": demonstrator_of(rd) if CELLS[cell].trains else DEMONSTRATOR_VERSION,
+            "demonstrator": demonstrator,
             "train_steps": int(config.train.steps) if CELLS[cell].trains else 0,
             "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - t1, 1),
             "resumed_from_step": resumed_from,  # train_seconds covers only the steps after it

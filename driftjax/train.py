@@ -339,16 +339,22 @@ def prepare_data(config, image_size: int):
     return path
 
 
+def dataset_demonstrator(path) -> int | None:
+    """The scripted demonstrator version a dataset records (meta/info.json's
+    "driftjax_source"), None if it records none (made elsewhere, or before the record)."""
+    from driftjax.data.lerobot import read_info, source_of  # noqa: PLC0415
+
+    return (source_of(read_info(path)) or {}).get("demonstrator")
+
+
 def warn_if_other_demonstrator(path: pathlib.Path) -> str | None:
     """Says so (and returns the warning) when the dataset at ``path``, which a run asked to
     generate there, holds another demonstrator's demos than today's: one that records an
     older version, or none (written before datasets recorded it). The run goes on with it
     (it may be meant: reproducing an older result); deleting it regenerates."""
-    from driftjax.data.lerobot import read_info, source_of  # noqa: PLC0415
     from driftjax.envs.expert import DEMONSTRATOR_VERSION  # noqa: PLC0415 (heavy: MJX)
 
-    source = source_of(read_info(path)) or {}
-    found = source.get("demonstrator")
+    found = dataset_demonstrator(path)
     if found == DEMONSTRATOR_VERSION:
         return None
     what = f"demonstrator {found}" if found is not None else "no demonstrator version (older than version 2)"
