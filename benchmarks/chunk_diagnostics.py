@@ -328,7 +328,9 @@ def format_table(result: dict) -> str:
 TRANSLATION = slice(0, 3)  # dx, dy, dz
 
 
-def _policy_name(report: dict) -> str:
+def method_name(report: dict) -> str:
+    """"drift-pdtd", "flow-10", "meanflow-1", ...: a report's method with its drifting geometry
+    or its sampling steps (what a table's row is named by)."""
     if report["method"] == "drift":
         return f"drift-{report['geometry']}"
     return f"{report['method']}-{report['num_steps']}"
@@ -347,7 +349,7 @@ def swap_table(reports: list[dict]) -> str:
     rows: dict[tuple, list[dict]] = {}
     for r in reports:
         if r.get("instruction_swap"):
-            rows.setdefault((_policy_name(r), _frames_label(r.get("frames"))), []).append(r)
+            rows.setdefault((method_name(r), _frames_label(r.get("frames"))), []).append(r)
 
     def cell(values):
         values = np.asarray(list(values), np.float64)

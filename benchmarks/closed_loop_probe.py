@@ -68,6 +68,7 @@ from driftjax.compile_cache import enable_compilation_cache
 from driftjax.envs import cpu_sim, make_suite
 from driftjax.envs.expert import DEMONSTRATOR_VERSION
 from driftjax.runtime import load_policy
+from chunk_diagnostics import method_name  # benchmarks/chunk_diagnostics.py, one name per method
 from cpu_study import two_proportion_z  # benchmarks/cpu_study.py, the study's z-tests
 from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
 
@@ -411,7 +412,7 @@ def policy_name(report: dict) -> str:
     if report["method"] == "expert":
         # reports from before the version was recorded (session 30) are all version 1's
         return f"expert (demonstrator {report.get('demonstrator', 1)})"
-    name = f"drift-{report['geometry']}" if report["method"] == "drift" else f"{report['method']}-{report['num_steps']}"
+    name = method_name(report)
     lead = report.get("lead")
     if lead:
         name += f" after {lead['chunks']} {lead['policy']} chunk{'s' if lead['chunks'] > 1 else ''}"
