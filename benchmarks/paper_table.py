@@ -225,12 +225,11 @@ def done_cells(records: list[dict], budget: str, demonstrator: int) -> set[tuple
 
 
 def demonstrator_of(run: pathlib.Path) -> int:
-    """The demonstrator version of the dataset a run trained on (its config.json's
-    data.path); 1 where the dataset records none (generated before versions were recorded)."""
-    from driftjax.train import dataset_demonstrator
+    """The demonstrator version of the demos a run trained on (`driftjax.train.run_demonstrator`:
+    its checkpoints' record, else its dataset's); 1 where neither records one (older runs)."""
+    from driftjax.train import run_demonstrator
 
-    data = json.loads((run / "config.json").read_text())["data"]["path"]
-    return int(dataset_demonstrator(data) or 1)
+    return int(run_demonstrator(run) or 1)
 
 
 # --------------------------------------------------------------------------------------

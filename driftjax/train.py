@@ -339,12 +339,37 @@ def prepare_data(config, image_size: int):
     return path
 
 
-def dataset_demonstrator(path) -> int | None:
-    """The scripted demonstrator version a dataset records (meta/info.json's
-    "driftjax_source"), None if it records none (made elsewhere, or before the record)."""
+def dataset_source(path) -> dict | None:
+    """The source record a dataset keeps (meta/info.json's "driftjax_source": its generator
+    and scripted demonstrator version), None if it keeps none (made elsewhere, or before the
+    record)."""
     from driftjax.data.lerobot import read_info, source_of  # noqa: PLC0415
 
-    return (source_of(read_info(path)) or {}).get("demonstrator")
+    return source_of(read_info(path))
+
+
+def dataset_demonstrator(path) -> int | None:
+    """The scripted demonstrator version a dataset records, None if it records none."""
+    return (dataset_source(path) or {}).get("demonstrator")
+
+
+def run_demonstrator(run_dir) -> int | None:
+    """The scripted demonstrator version of the demos a run trained on: from its latest
+    checkpoint's metadata (``"data_source"``, kept since session 31, so it holds after the
+    dataset is gone), else from the dataset its config.json names; None where neither says."""
+    run_dir = pathlib.Path(run_dir)
+    try:
+        meta = ckpt_lib.load_run_meta(run_dir)
+    except ckpt_lib.CheckpointError:  # no checkpoint yet (or none readable): ask the dataset
+        meta = {}
+    if "data_source" in meta:
+        return (meta["data_source"] or {}).get("demonstrator")
+    config = ml_collections.ConfigDict(json.loads((run_dir / "config.json").read_text()))
+    path = pathlib.Path(config.data.path or default_demo_path(config, config.model.image_size))
+    if not (path / "meta" / "info.json").is_file():
+        raise TrainingError(f"{run_dir} trained on {path}, which is gone, and its checkpoints do not "
+                            "record the demos' source (runs before session 31)")
+    return dataset_demonstrator(path)
 
 
 def warn_if_other_demonstrator(path: pathlib.Path) -> str | None:
@@ -488,6 +513,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     t_setup = time.perf_counter()
     data_path = prepare_data(config, model_config.image_size)
     dataset = LeRobotDataset(data_path)
+    data_source = dataset_source(data_path)
     norm_stats = NormStats.from_json(meta["norm_stats"]) if meta else None
     loader = DataLoader(
         dataset,
@@ -536,6 +562,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
             "method": config.method,
             "cameras": list(loader.feature_map.cameras),
             "num_cameras": loader.num_cameras,
+            "data_source": data_source,  # which generator and demonstrator made the demos
         }
         checkpointer.save(step, state, meta_out)
 

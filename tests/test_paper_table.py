@@ -3,6 +3,7 @@
 import json
 import os
 import pathlib
+import shutil
 import statistics
 import subprocess
 import sys
@@ -219,3 +220,7 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     profile = result["flow_time_profile"]
     assert len(profile["mse"]) == len(profile["t"]) == len(profile["mse_fed_t1"]) and "flow MSE, fed t = 1" in out.stdout
     assert profile["mse"][-1] == pytest.approx(profile["mse_fed_t1"][-1]) and all(v > 0 for v in profile["mse"])
+
+    # a run's demonstrator is its checkpoints' record, so it holds once the dataset is gone
+    shutil.rmtree(pt.data_dir(runs, "cpu"))
+    assert [pt.demonstrator_of(runs / f"cpu-{c}-s42") for c in ("flow", "warm-start")] == [DEMONSTRATOR_VERSION] * 2

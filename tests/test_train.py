@@ -3,6 +3,7 @@
 import dataclasses
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -173,6 +174,27 @@ def test_an_interrupted_generation_leaves_no_dataset_behind(tmp_path, monkeypatc
     with pytest.raises(KeyboardInterrupt):
         train.prepare_data(_demo_config(tmp_path / "demos"), 32)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_run_without_checkpoints_reads_its_demonstrator_from_its_dataset(tmp_path):
+    """Before its first checkpoint (or for runs older than the checkpoints' record) a run's
+    demonstrator is its dataset's; with the dataset gone too, it cannot be told: an error."""
+    import json
+
+    from driftjax.data import LeRobotWriter
+    from driftjax.data.synthetic import synthetic_episode, synthetic_features
+
+    feats = synthetic_features("libero", image_size=8)
+    with LeRobotWriter(tmp_path / "demos", fps=10, features=feats, robot_type="panda",
+                       source={"demonstrator": 7}) as w:
+        w.add_episode(synthetic_episode(np.random.default_rng(0), 4, feats), "t")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"data": {"path": str(tmp_path / "demos")}, "model": {"image_size": 8}}))
+    assert train.run_demonstrator(run) == 7
+    shutil.rmtree(tmp_path / "demos")
+    with pytest.raises(train.TrainingError, match="which is gone"):
+        train.run_demonstrator(run)
 
 
 def test_post_training_on_other_demonstrations_warns(dataset, tmp_path):
