@@ -110,3 +110,20 @@ def test_generate_keeps_only_successful_episodes_cut_after_success():
   assert set(eps[0]) == {"image", "wrist_image", "state", "actions"}
   feats = gen.features((8, 8))
   assert feats["image"]["shape"] == (8, 8, 3) and feats["state"]["shape"] == (8,)
+
+
+def test_measure_experts_writes_its_table_and_names_the_demonstrator(tmp_path):
+  import json
+
+  from driftjax.envs import measure_experts
+
+  docs = tmp_path / "envs.md"
+  docs.write_text("intro\n\n" + measure_experts.BEGIN + "\nold\n" + measure_experts.END + "\n\nrest\n")
+  measure_experts.main(["--suite", "spatial", "--episodes", "1", "--backend", "c", "--out", str(tmp_path),
+                        "--docs", str(docs)])
+  result, = json.loads((tmp_path / "expert_success.json").read_text())
+  assert result["demonstrator"] == ex.DEMONSTRATOR_VERSION and len(result["tasks"]) == 10
+  assert all(row["episodes"] == 1 and 0.0 <= row["success_rate"] <= 1.0 for row in result["tasks"])
+  text = docs.read_text()
+  assert "\nold\n" not in text and text.startswith("intro") and text.endswith("rest\n")
+  assert f"demonstrator version {ex.DEMONSTRATOR_VERSION}" in text and f"`{result['tasks'][0]['task']}`" in text

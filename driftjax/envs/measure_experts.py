@@ -28,7 +28,8 @@ BEGIN, END = "<!-- expert-table:begin -->", "<!-- expert-table:end -->"
 
 def measure_suite(name: str, episodes: int, seed: int = 0, batch_size: int | None = None,
                   backend: str = "mjx") -> dict:
-  """Success rate and mean episode length (steps to first success) per task of a suite.
+  """Success rate and mean episode length (steps to first success) per task of a suite, with
+  the demonstrator's version (``expert.DEMONSTRATOR_VERSION``).
 
   ``backend``: "mjx" (the jitted, vmapped MJX rollout) or "c" (MuJoCo C reference, CPU).
   """
@@ -79,7 +80,8 @@ def measure_suite(name: str, episodes: int, seed: int = 0, batch_size: int | Non
         "all_finite": bool(fin[m].all()),
     })
   device = "MuJoCo C (CPU reference backend)" if backend == "c" else f"MJX on {jax.devices()[0]}"
-  return {"suite": name, "seconds": time.time() - t0, "device": device, "backend": backend, "tasks": rows}
+  return {"suite": name, "seconds": time.time() - t0, "device": device, "backend": backend,
+          "demonstrator": ex.DEMONSTRATOR_VERSION, "tasks": rows}
 
 
 def random_action_check(name: str, steps: int, seed: int = 0, backend: str = "mjx") -> bool:
@@ -163,8 +165,8 @@ def main(argv=None):
       json.dump(results, f, indent=2)
   if args.docs:
     note = (f"Measured with `python -m driftjax.envs.measure_experts --suite {args.suite} --episodes "
-            f"{args.episodes} --backend {args.backend}` on {results[0]['device']} (randomized demo "
-            f"initial states, seed {args.seed}).")
+            f"{args.episodes} --backend {args.backend}` on {results[0]['device']} (demonstrator version "
+            f"{ex.DEMONSTRATOR_VERSION}, randomized demo initial states, seed {args.seed}).")
     rnd = [r for r in results if "random_actions" in r]
     if rnd:
       note += " Random actions, {} steps per task: {}.".format(
