@@ -68,6 +68,7 @@ from driftjax.compile_cache import enable_compilation_cache
 from driftjax.envs import cpu_sim, make_suite
 from driftjax.envs.expert import DEMONSTRATOR_VERSION
 from driftjax.runtime import load_policy
+from driftjax.train import TrainingError, run_demonstrator
 from chunk_diagnostics import method_name  # benchmarks/chunk_diagnostics.py, one name per method
 from cpu_study import two_proportion_z  # benchmarks/cpu_study.py, the study's z-tests
 from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
@@ -365,7 +366,7 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
         "benchmark": "closed_loop_probe", "run": None if policy is None else str(run_dir),
         "step": None if policy is None else policy.step,
         **({"method": "expert", "geometry": None, "num_steps": None, "demonstrator": DEMONSTRATOR_VERSION}
-           if policy is None else _identity(policy, num_steps)),
+           if policy is None else {**_identity(policy, num_steps), "demonstrator": _learned_from(run_dir)}),
         "noise_scale": noise_scale,
         "use_ema": use_ema,
         "device": jax.devices()[0].device_kind, "backend": "c", "suite": suite_name, "seed": seed,
@@ -389,6 +390,15 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     }
 
 
+def _learned_from(run_dir) -> int | None:
+    """The demonstrator version of the demos a run trained on; None where nothing records it
+    (a dataset made elsewhere, or gone with a run older than the checkpoints' record)."""
+    try:
+        return run_demonstrator(run_dir)
+    except TrainingError:
+        return None
+
+
 def _identity(policy, num_steps: int | None = None) -> dict:
     """The fields of a report that `policy_name` reads, for a loaded policy sampled with
     ``num_steps`` (None: its own)."""
@@ -407,12 +417,16 @@ def _pct(x) -> str:
 
 def policy_name(report: dict) -> str:
     """"flow-10", "drift-pdtd", "expert (demonstrator 2)", ...: the method, with the flow steps
-    or drifting geometry (the scripted demonstrators with their version); "drift-pdtd after 1
-    flow-10 chunk" for a report whose first chunks came from a lead."""
+    or drifting geometry (the scripted demonstrators with their version); "flow-10, demos of
+    demonstrator 2" for a policy that learned from demos of a version after 1 (every result
+    before session 31 learned from version 1's, and their rows stay as they were named);
+    "drift-pdtd after 1 flow-10 chunk" for a report whose first chunks came from a lead."""
     if report["method"] == "expert":
         # reports from before the version was recorded (session 30) are all version 1's
         return f"expert (demonstrator {report.get('demonstrator', 1)})"
     name = method_name(report)
+    if report.get("demonstrator") not in (None, 1):
+        name += f", demos of demonstrator {report['demonstrator']}"
     lead = report.get("lead")
     if lead:
         name += f" after {lead['chunks']} {lead['policy']} chunk{'s' if lead['chunks'] > 1 else ''}"

@@ -135,8 +135,17 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     assert report["replan_disagreement"]["translation"] is None  # R = H: no overlap to compare
     assert set(report["jumps"]["boundary"]) == set(probe.GROUPS)
 
-    # --table pools the reports under a folder into one row per (policy, R, noise).
+    # the demos it learned from record no demonstrator (synthetic data): the bare method name
+    assert report["demonstrator"] is None and probe.policy_name(report) == probe.method_name(report)
+
+    # --table pools the reports under a folder into one row per (policy, R, noise); a policy
+    # that learned from another demonstrator's demos gets a row of its own
+    later = {**report, "demonstrator": 2}
+    (tmp_path / "later").mkdir()
+    (tmp_path / "later" / "closed_loop_r10_fresh_seed42.json").write_text(json.dumps(later))
     assert probe.main(["--table", str(tmp_path)]) == 0
+    assert f"| {probe.policy_name(report)}, demos of demonstrator 2 | spatial | 10 | fresh | 1 |" in (
+        tmp_path / "closed_loop.md").read_text()
     main_table, contact_table = (tmp_path / "closed_loop.md").read_text().split("\n\nAt the named object:\n\n")
     start = f"| {probe.policy_name(report)} | spatial | 10 | fresh | 1 |"
     row = [line for line in main_table.splitlines() if line.startswith(start)]
