@@ -308,3 +308,21 @@ def test_the_handoff_table_counts_what_each_policy_moves_after_the_handoff_from_
         probe.handoff_table([flow, differs])
     other_seed = {**led, "seed": 7}  # no run of the lead on these episodes: no row
     assert len(probe.handoff_table([flow, other_seed]).splitlines()) == 2
+
+
+def test_the_shipped_demonstrator_comparison_is_its_reports():
+    """docs/results/closed_loop_goal_d2: each policy of seed 42 trained on version-1 and on
+    version-2 demos (same recipe), probed on the same 500 episodes; closed_loop.md is what
+    --table makes of them, and each version keeps its own row."""
+    folder = SHIPPED.parent / "closed_loop_goal_d2"
+    reports = [json.loads(p.read_text()) for p in sorted(folder.rglob("closed_loop_*.json"))]
+    assert (folder / "closed_loop.md").read_text() == probe.report_tables(reports) + "\n"
+    assert {(r["seed"], r["episodes_per_task"], r["suite"], r["replan_steps"], r["noise"]) for r in reports} == \
+        {(42, 50, "goal", 5, "fresh"), (42, 50, "goal", 1, "fresh")}
+    policies = [r for r in reports if r["method"] != "expert"]
+    by_name = {}
+    for r in policies:
+        by_name.setdefault(probe.method_name(r), []).append(r.get("demonstrator"))
+    assert by_name and all(sorted(v, key=str) == [2, None] for v in by_name.values())  # one run of each
+    names = {probe.policy_name(r) for r in policies}
+    assert len(names) == len(policies)  # never pooled
