@@ -364,6 +364,8 @@ def run_demonstrator(run_dir) -> int | None:
         meta = {}
     if "data_source" in meta:
         return (meta["data_source"] or {}).get("demonstrator")
+    if not (run_dir / "config.json").is_file():  # not a driftjax run directory (an export, ...)
+        return None
     config = ml_collections.ConfigDict(json.loads((run_dir / "config.json").read_text()))
     path = pathlib.Path(config.data.path or default_demo_path(config, config.model.image_size))
     if not (path / "meta" / "info.json").is_file():

@@ -195,6 +195,7 @@ def test_a_run_without_checkpoints_reads_its_demonstrator_from_its_dataset(tmp_p
     shutil.rmtree(tmp_path / "demos")
     with pytest.raises(train.TrainingError, match="which is gone"):
         train.run_demonstrator(run)
+    assert train.run_demonstrator(tmp_path / "not-a-run") is None  # neither checkpoints nor config
 
 
 def test_post_training_on_other_demonstrations_warns(dataset, tmp_path):
