@@ -230,10 +230,9 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
     if data is None:  # the run's own training data ("" means the generated tabletop default)
         import ml_collections
 
-        from driftjax.train import default_demo_path
+        from driftjax.train import demo_path
 
-        data = pathlib.Path(policy.config["data"]["path"]
-                            or default_demo_path(ml_collections.ConfigDict(policy.config), cfg.image_size))
+        data = demo_path(ml_collections.ConfigDict(policy.config), cfg.image_size)
     loader = DataLoader(LeRobotDataset(data), batch_size=batch, horizon=cfg.action_horizon, seed=seed,
                         image_size=cfg.image_size, norm_stats=policy.norm_stats, prefetch=0)
     try:

@@ -28,6 +28,7 @@ from driftjax import checkpoint as ckpt_lib
 from driftjax import configlib, inputs, models, objectives, sharding
 from driftjax.compile_cache import enable_compilation_cache
 from driftjax.data import DataLoader, LeRobotDataset, NormStats, save_norm_stats
+from driftjax.data.lerobot import source_of
 
 
 class TrainingError(RuntimeError):
@@ -234,6 +235,7 @@ def parent_data_warning(parent_meta: dict, data_path, norm_stats: NormStats) -> 
         return None
     try:
         parent_config = ml_collections.ConfigDict(parent_meta["config"])
+        # data.path first: a parent's config may name no model.image_size when it names a path
         parent_data = parent_config.data.path or default_demo_path(parent_config, parent_config.model.image_size)
     except (KeyError, AttributeError):
         parent_data = ""
@@ -301,6 +303,11 @@ def default_demo_path(config, image_size: int) -> str:
     return f"data/tabletop-{suites}-{image_size}px-{config.data.generate_episodes_per_task}demos-s{config.seed}"
 
 
+def demo_path(config, image_size: int) -> pathlib.Path:
+    """The dataset a run reads: ``data.path``, or the generated demos' default cache."""
+    return pathlib.Path(config.data.path or default_demo_path(config, image_size))
+
+
 def prepare_data(config, image_size: int):
     """Generates the MJX tabletop demonstrations into ``data.path`` if asked and absent.
 
@@ -311,7 +318,7 @@ def prepare_data(config, image_size: int):
     it, the other discards its copy and uses that one. Only a run killed outright leaves its
     ``<name>.partial-<pid>-*`` directory behind; nothing reads it, and it is safe to delete.
     """
-    path = pathlib.Path(config.data.path or default_demo_path(config, image_size))
+    path = demo_path(config, image_size)
     if (path / "meta" / "info.json").is_file() and config.data.generate:
         warn_if_other_demonstrator(path)
     if (path / "meta" / "info.json").is_file() or not config.data.generate:
@@ -343,7 +350,7 @@ def dataset_source(path) -> dict | None:
     """The source record a dataset keeps (meta/info.json's "driftjax_source": its generator
     and scripted demonstrator version), None if it keeps none (made elsewhere, or before the
     record)."""
-    from driftjax.data.lerobot import read_info, source_of  # noqa: PLC0415
+    from driftjax.data.lerobot import read_info  # noqa: PLC0415
 
     return source_of(read_info(path))
 
@@ -367,7 +374,7 @@ def run_demonstrator(run_dir) -> int | None:
     if not (run_dir / "config.json").is_file():  # not a driftjax run directory (an export, ...)
         return None
     config = ml_collections.ConfigDict(json.loads((run_dir / "config.json").read_text()))
-    path = pathlib.Path(config.data.path or default_demo_path(config, config.model.image_size))
+    path = demo_path(config, config.model.image_size)
     if not (path / "meta" / "info.json").is_file():
         raise TrainingError(f"{run_dir} trained on {path}, which is gone, and its checkpoints do not "
                             "record the demos' source (runs before session 31)")
@@ -515,7 +522,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     t_setup = time.perf_counter()
     data_path = prepare_data(config, model_config.image_size)
     dataset = LeRobotDataset(data_path)
-    data_source = dataset_source(data_path)
+    data_source = source_of(dataset.info)  # as read by the dataset: no second read of info.json
     norm_stats = NormStats.from_json(meta["norm_stats"]) if meta else None
     loader = DataLoader(
         dataset,
