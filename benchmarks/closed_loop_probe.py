@@ -22,7 +22,9 @@ what only the closed loop shows:
   open-to-closed crossings issued within 3 cm of the object: a grasp, not a clutch at air);
   and how undecided the command was on the approach (open / between / closed, over the
   steps within 5 cm of the object before it was first raised): tells a policy that arrives
-  and fails to close from one that closes in the wrong place or half-closes;
+  and fails to close from one that closes in the wrong place or half-closes; pooled over the
+  suite and, in each ``per_task`` entry, for that task alone (a push approaches with closed
+  fingers by design, so read a suite's approach command with its push task apart);
 * **instruction swap** (``--swap-instruction``): each chunk sampled again from the same
   frames, state and noise with another task's instruction, and how far it lies from the
   executed one, by episode time (the first chunk, drawn where the demonstrations start, and
@@ -362,6 +364,9 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
                         lead=lead_rpolicy, lead_chunks=lead_chunks if lead_rpolicy is not None else 0)
     seconds = time.perf_counter() - start
     summary = evaluate.summarize(suite, task_ids, rec.outcomes, seconds)
+    # (grip, live, distance, min_target, first raised), one row per episode: pooled, and per task
+    contact_inputs = (np.asarray(rec.actions[..., 6]), np.asarray(rec.live), np.asarray(rec.target_distance),
+                      np.asarray(rec.min_target), np.asarray(rec.first_step[:, evaluate.OUTCOMES.index("raised")]))
     return {
         "benchmark": "closed_loop_probe", "run": None if policy is None else str(run_dir),
         "step": None if policy is None else policy.step,
@@ -375,13 +380,14 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
         **({"lead": {"run": str(lead_dir), "policy": policy_name(_identity(lead_policy)), "chunks": lead_chunks}}
            if lead_policy is not None else {}),
         "outcomes": {"successes": summary["successes"], **{k: summary[k] for k in evaluate.COUNTS}},
-        "per_task": [{k: t[k] for k in ("task", "successes", *evaluate.COUNTS)} for t in summary["tasks"]],
+        "per_task": [{**{k: t[k] for k in ("task", "successes", *evaluate.COUNTS)},
+                      "contact": contact_statistics(*(x[task_ids == i] for x in contact_inputs))}
+                     for i, t in enumerate(summary["tasks"])],
         "jumps": jump_statistics(rec.actions, rec.live, replan_steps),
         "replan_disagreement": _group_means(rec.disagreement, np.ones(len(rec.disagreement))),
         "replans_compared": int(len(rec.disagreement)),
         "reach": reach_statistics(rec.min_target, rec.min_other),
-        "contact": contact_statistics(rec.actions[..., 6], rec.live, rec.target_distance, rec.min_target,
-                                      rec.first_step[:, evaluate.OUTCOMES.index("raised")]),
+        "contact": contact_statistics(*contact_inputs),
         **({"instruction_swap": swap_statistics(rec.swap)} if swap_instruction else {}),
         "live_steps_per_episode": float(rec.live.sum(axis=1).mean()),
         # per outcome, per episode (the evaluator's order): control steps run when it first held, -1 never

@@ -199,6 +199,13 @@ def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_o
     assert report["demonstrator"] == DEMONSTRATOR_VERSION and report["outcomes"]["successes"] == 10
     assert probe.policy_name(report) == f"expert (demonstrator {DEMONSTRATOR_VERSION})"
     assert probe.policy_name({k: v for k, v in report.items() if k != "demonstrator"}) == "expert (demonstrator 1)"
+    # per task too: the push approaches its cube with closed fingers only, a place opens first;
+    # the tasks' figures pool to the report's (one episode each)
+    tasks = {t["task"]: t["contact"] for t in report["per_task"]}
+    assert tasks["push_blue_cube_to_zone"]["approach_command"]["closed"] == 1.0
+    assert tasks["put_red_cube_on_plate"]["approach_command"]["open"] > 0.2
+    assert sum(c["reached"] for c in tasks.values()) == report["contact"]["reached"]
+    assert np.mean([c["approach_steps"] for c in tasks.values()]) == pytest.approx(report["contact"]["approach_steps"])
     with pytest.raises(ValueError, match="within 1..1"):
         probe.probe_rollout(suite, None, task_ids, flat, keys, replan_steps=5)
     with pytest.raises(ValueError, match="replan_steps 1"):
