@@ -67,7 +67,7 @@ import numpy as np
 
 from driftjax import evaluate
 from driftjax.compile_cache import enable_compilation_cache
-from driftjax.envs import cpu_sim, make_suite
+from driftjax.envs import cpu_sim, make_suite, tasks
 from driftjax.envs.expert import DEMONSTRATOR_VERSION
 from driftjax.runtime import load_policy
 from driftjax.train import TrainingError, run_demonstrator
@@ -555,12 +555,27 @@ def _moved_not_reached(group: list[dict]) -> str:
                    for g in group))
 
 
+def approach_closed_without_pushes(report: dict) -> float | None:
+    """The closed share of the approach command (`contact_statistics`) over the report's
+    tasks whose first goal is no push, weighted by their approach steps: a push approaches
+    with closed fingers by design (docs/envs.md, "Scripted demonstrators"), so this is the
+    share that says where a policy closes on the way to a grasp. None where the report has
+    no per-task contact (probed before session 32) or no such approach step."""
+    if not all("contact" in t for t in report["per_task"]):
+        return None
+    pushes = {t.name for t in tasks.suite_spec(report["suite"]).tasks if t.goals[0][0] == tasks.PUSH}
+    kept = [t["contact"] for t in report["per_task"] if t["task"] not in pushes and t["contact"]["approach_command"]]
+    steps = sum(c["approach_steps"] for c in kept)
+    return sum(c["approach_steps"] * c["approach_command"]["closed"] for c in kept) / steps if steps else None
+
+
 def contact_table(reports: list[dict]) -> str:
     """Markdown, one row per (policy, R, noise) of the reports with `contact_statistics`
     (no instruction swap): the episodes that reached the named object, of those the ones
     that raised it, and the episodes that moved it without reaching it (pushed or knocked
     from further than GRASP_M; where the report has per-episode closest approaches), summed
-    over the reports (seeds); the rest as mean ± sample std over them."""
+    over the reports (seeds); the rest as mean ± sample std over them, with, where reports
+    carry contact per task, `approach_closed_without_pushes`."""
     rows: dict[tuple, list[dict]] = {}
     for r in reports:
         if "contact" in r and "instruction_swap" not in r:
@@ -568,6 +583,9 @@ def contact_table(reports: list[dict]) -> str:
     head = ["policy", "suite", "R", "noise", "runs", f"reached ≤ {GRASP_M * 100:g} cm", "raised of reached",
             "moved, not reached", "closes / episode", f"closes within {GRASP_M * 100:g} cm", f"approach steps (≤ {APPROACH_M * 100:g} cm, "
             "before the raise) / episode", "approach command open / between / closed"]
+    # reports probed since session 32 carry contact per task: then the approach without pushes too
+    per_task = any(approach_closed_without_pushes(g) is not None for group in rows.values() for g in group)
+    head += ["approach closed, tasks not begun by a push"] if per_task else []
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
 
     for (name, r, noise, suite), group in sorted(rows.items(), key=_row_order):
@@ -580,6 +598,7 @@ def contact_table(reports: list[dict]) -> str:
                  f"{raised} ({raised / reached:.2f})" if reached else "—", _moved_not_reached(group),
                  _mean_std(x["closes_per_episode"] for x in c),
                  _mean_std(x["closes_at_object"] for x in c), _mean_std(x["approach_steps"] for x in c), command]
+        cells += [_mean_std(approach_closed_without_pushes(g) for g in group)] if per_task else []
         lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' | '.join(cells)} |")
     return "\n".join(lines)
 
