@@ -71,6 +71,22 @@ def test_contact_statistics_split_closes_and_the_approach_by_distance_and_the_fi
     assert none["raised_of_reached"] is None and none["closes_at_object"] is None and none["approach_command"] is None
 
 
+def test_the_approach_without_pushes_leaves_out_the_tasks_begun_by_a_push():
+    def task(name, steps, closed):
+        command = None if steps == 0 else {"open": 1 - closed, "between": 0.0, "closed": closed}
+        return {"task": name, "contact": {"approach_steps": steps, "approach_command": command}}
+
+    report = {"suite": "goal", "per_task": [task("push_blue_cube_to_zone", 10.0, 1.0), task("put_red_cube_on_plate", 30.0, 0.2),
+                                            task("stack_red_on_green", 10.0, 0.6), task("put_red_cube_in_basket", 0.0, 0.0)]}
+    assert probe.approach_closed_without_pushes(report) == pytest.approx((30 * 0.2 + 10 * 0.6) / 40)
+    # long's push begins a two-stage task; its other tasks count
+    long = {"suite": "long", "per_task": [task("push_blue_to_zone_red_on_plate", 5.0, 1.0), task("x", 5.0, 0.0)]}
+    assert probe.approach_closed_without_pushes(long) == 0.0
+    assert probe.approach_closed_without_pushes({"suite": "goal", "per_task": [{"task": "x"}]}) is None  # older report
+    only_push = {"suite": "goal", "per_task": [task("push_blue_cube_to_zone", 10.0, 1.0)]}
+    assert probe.approach_closed_without_pushes(only_push) is None
+
+
 def test_reach_statistics_count_closest_approaches():
     near = np.array([0.01, 0.04, 0.2, 0.03])
     other = np.array([0.05, 0.02, np.inf, 0.03])  # episode 1 came closer to another object; a tie is not closer
@@ -318,9 +334,10 @@ def test_the_handoff_table_counts_what_each_policy_moves_after_the_handoff_from_
 
 
 def test_the_shipped_demonstrator_comparison_is_its_reports():
-    """docs/results/closed_loop_goal_d2: each policy of seed 42 trained on version-1 and on
-    version-2 demos (same recipe), probed on the same 500 episodes; closed_loop.md is what
-    --table makes of them, and each version keeps its own row."""
+    """docs/results/closed_loop_goal_d2: each policy of training seeds 42 and 43 trained on
+    version-1 and on version-2 demos (same recipe), probed on the same 500 episodes;
+    closed_loop.md is what --table makes of them (seeds pooled), and each version keeps its
+    own row."""
     folder = SHIPPED.parent / "closed_loop_goal_d2"
     reports = [json.loads(p.read_text()) for p in sorted(folder.rglob("closed_loop_*.json"))]
     assert (folder / "closed_loop.md").read_text() == probe.report_tables(reports) + "\n"
@@ -330,6 +347,10 @@ def test_the_shipped_demonstrator_comparison_is_its_reports():
     by_name = {}
     for r in policies:
         by_name.setdefault(probe.method_name(r), []).append(r.get("demonstrator"))
-    assert by_name and all(sorted(v, key=str) == [2, None] for v in by_name.values())  # one run of each
-    names = {probe.policy_name(r) for r in policies}
-    assert len(names) == len(policies)  # never pooled
+    assert by_name and all(sorted(v, key=str) == [2, 2, None, None] for v in by_name.values())  # 2 seeds
+    runs = {}
+    for r in policies:
+        runs.setdefault(probe.policy_name(r), set()).add(r["run"])
+    assert len(runs) == 2 * len(by_name) and all(len(v) == 2 for v in runs.values())  # versions never pooled
+    assert all("contact" in t for r in reports for t in r["per_task"])  # the push task can be read apart
+    assert "approach closed, tasks not begun by a push" in (folder / "closed_loop.md").read_text()
