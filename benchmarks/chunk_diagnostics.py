@@ -12,7 +12,10 @@ reports per action channel (normalized units, valid steps only):
     ``nearest_other_demo``: the same with G demos of *other* conditions in place of the
     chunks. A nearest sibling well below the nearest other demo means the generated set
     covers the demonstrated mode; equal means the chunks are no better than demos drawn
-    at random;
+    at random; ``nearest_sibling_chunk`` and ``nearest_other_demo_chunk`` (one number each):
+    the same over the whole chunk, min over G of the mean over channels, never below the
+    channels' mean of the per-channel figure; a large excess means each channel's nearest
+    sibling is another chunk (a generator that mixes modes coupled across channels);
   * ``sibling_spread``: std over G (averaged): how diverse the siblings are;
   * ``amplitude_ratio``: mean |chunk - batch mean of demos| over ``unconditional``: 1 when
     the chunks swing about the average action as far as the demonstrations do, below 1
@@ -109,11 +112,18 @@ def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndar
     others = np.stack([rng.choice(np.delete(np.arange(b), i), size=g, replace=g > b - 1) for i in range(b)])
     nearest_sibling = per_traj_error(gen).min(axis=1).mean(axis=0)
     nearest_other = per_traj_error(dem[others]).min(axis=1).mean(axis=0)
+    # The whole chunk at once: the nearest sibling over the mean of all channels' errors. It is
+    # never below the channels' mean of ``nearest_sibling``; the excess is how far the per-channel
+    # nearest siblings are different chunks (modes coupled across channels, mixed by the generator).
+    nearest_sibling_chunk = float(per_traj_error(gen).mean(axis=2).min(axis=1).mean())
+    nearest_other_chunk = float(per_traj_error(dem[others]).mean(axis=2).min(axis=1).mean())
     return {
         "unconditional": unconditional.tolist(),
         "sibling_mean_error": sibling_mean_error.tolist(),
         "nearest_sibling": nearest_sibling.tolist(),
         "nearest_other_demo": nearest_other.tolist(),
+        "nearest_sibling_chunk": nearest_sibling_chunk,
+        "nearest_other_demo_chunk": nearest_other_chunk,
         "sibling_spread": sibling_spread.tolist(),
         "amplitude_ratio": ratio_to_spread(amplitude, unconditional),
     }

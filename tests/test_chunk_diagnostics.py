@@ -44,6 +44,21 @@ def test_padded_steps_and_channels_do_not_count():
     assert np.allclose(s["nearest_sibling"], 0) and np.allclose(s["sibling_mean_error"], 0)
 
 
+def test_the_whole_chunk_nearest_sibling_tells_mixed_channels_from_coupled_ones():
+    rng = np.random.default_rng(7)
+    # two modes coupled across channels: both up (+1, +1) or both down (-1, -1)
+    sign = np.where(rng.random(40) < 0.5, 1.0, -1.0)
+    demo = np.repeat(sign[:, None, None], 2, axis=2) * np.ones((40, 5, 2))
+    mask = np.ones((40, 5), bool)
+    coupled = np.stack([np.ones((40, 5, 2)), -np.ones((40, 5, 2))], axis=1)  # (B, G=2, H, D)
+    mixed = coupled * np.array([1.0, -1.0])  # (+1, -1) and (-1, +1): each channel's modes, never both
+    c, m = cd.chunk_statistics(coupled, demo, mask, 2, rng), cd.chunk_statistics(mixed, demo, mask, 2, rng)
+    assert np.allclose(c["nearest_sibling"], 0) and np.allclose(m["nearest_sibling"], 0)  # per channel alike
+    assert c["nearest_sibling_chunk"] == pytest.approx(0.0)
+    assert m["nearest_sibling_chunk"] == pytest.approx(1.0)  # one channel of two off by 2 in every sibling
+    assert m["nearest_sibling_chunk"] >= np.mean(m["nearest_sibling"])
+
+
 def test_unconditional_is_the_mean_absolute_deviation():
     rng = np.random.default_rng(2)
     demo = rng.normal(size=(50, 5, 2))
