@@ -110,13 +110,14 @@ def chunk_statistics(generated: np.ndarray, demo: np.ndarray, step_mask: np.ndar
         return (np.abs(cands - dem[:, None]) * valid[:, None, :, None]).sum(axis=2) / steps[:, None]
 
     others = np.stack([rng.choice(np.delete(np.arange(b), i), size=g, replace=g > b - 1) for i in range(b)])
-    nearest_sibling = per_traj_error(gen).min(axis=1).mean(axis=0)
-    nearest_other = per_traj_error(dem[others]).min(axis=1).mean(axis=0)
+    sibling_error, other_error = per_traj_error(gen), per_traj_error(dem[others])  # (B, G, D) each
+    nearest_sibling = sibling_error.min(axis=1).mean(axis=0)
+    nearest_other = other_error.min(axis=1).mean(axis=0)
     # The whole chunk at once: the nearest sibling over the mean of all channels' errors. It is
     # never below the channels' mean of ``nearest_sibling``; the excess is how far the per-channel
     # nearest siblings are different chunks (modes coupled across channels, mixed by the generator).
-    nearest_sibling_chunk = float(per_traj_error(gen).mean(axis=2).min(axis=1).mean())
-    nearest_other_chunk = float(per_traj_error(dem[others]).mean(axis=2).min(axis=1).mean())
+    nearest_sibling_chunk = float(sibling_error.mean(axis=2).min(axis=1).mean())
+    nearest_other_chunk = float(other_error.mean(axis=2).min(axis=1).mean())
     return {
         "unconditional": unconditional.tolist(),
         "sibling_mean_error": sibling_mean_error.tolist(),
