@@ -30,18 +30,22 @@ what only the closed loop shows:
   executed one, by episode time (the first chunk, drawn where the demonstrations start, and
   later ones, in states of the policy's making).
 
-Three interventions test what those numbers suggest: ``--replan-steps`` (execute more or
+Four interventions test what those numbers suggest: ``--replan-steps`` (execute more or
 less of each chunk), ``--noise persistent`` (every replan of an episode starts from the same
-noise, so a one-step generator keeps its sampled mode instead of drawing a new one), and
+noise, so a one-step generator keeps its sampled mode instead of drawing a new one),
 ``--lead RUN --lead-chunks K`` (the first K chunks of every episode come from another
 checkpoint, e.g. flow-10's, with the same noise; the probed policy plans every later one: is
-a policy's gap in its first decisions, or in what it does after them?).
+a policy's gap in its first decisions, or in what it does after them?), and ``--hold-gripper
+open|closed`` (every executed gripper command replaced by fully open or fully closed, the
+arm's commands left as planned: does a policy that fails to reach the object fail because
+its fingers are closed on the way in, or because its arm goes elsewhere? With ``closed`` on
+the scripted demonstrators: how close closed fingers can get at all).
 
     python benchmarks/closed_loop_probe.py --checkpoint RUN --suite goal --episodes-per-task 10 \
         --seed 42 [--replan-steps 5] [--noise fresh|persistent] [--swap-instruction] [--num-steps K] \
-        [--lead RUN2 --lead-chunks K] --out OUT
+        [--lead RUN2 --lead-chunks K] [--hold-gripper open|closed] --out OUT
 
-Writes ``OUT/closed_loop_r<R>_<noise>[_swap][_lead<K>]_seed<S>.json`` and prints a summary. The
+Writes ``OUT/closed_loop_r<R>_<noise>[_swap][_lead<K>][_held-<open|closed>]_seed<S>.json`` and prints a summary. The
 references: ``--expert --replan-steps 1`` probes the scripted demonstrators on the same
 episodes, ``--demos DATASET`` measures a dataset's demonstrations (jumps and gripper
 switches). ``--table DIR`` tabulates every probe report under DIR (seeds pooled), with, for
@@ -78,6 +82,8 @@ from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is 
 # Channel groups of the 7-d action: end-effector translation, rotation, gripper.
 GROUPS = {"translation": slice(0, 3), "rotation": slice(3, 6), "gripper": slice(6, 7)}
 NOISE_MODES = ("fresh", "persistent")
+# `--hold-gripper`: the executed gripper command (the action's last channel, [-1, 1]) it forces
+HELD_GRIPPER = {"open": -1.0, "closed": 1.0}
 
 
 def _group_means(values: np.ndarray, weights: np.ndarray) -> dict[str, float | None]:
@@ -234,7 +240,7 @@ class ProbeRollout(NamedTuple):
 def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.ndarray, flat: dict,
                   keys: np.ndarray, *, replan_steps: int, persistent_noise: bool = False,
                   swap_instruction: bool = False, lead: evaluate.RolloutPolicy | None = None,
-                  lead_chunks: int = 0) -> ProbeRollout:
+                  lead_chunks: int = 0, hold_gripper: str | None = None) -> ProbeRollout:
     """Episodes (N,) on MuJoCo C as `evaluate.rollout_c`, recording what they execute.
 
     ``rpolicy`` must return whole chunks (built with ``replan_steps`` = the action horizon H);
@@ -246,8 +252,11 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
     ``rpolicy`` None: the scripted demonstrators (privileged state, one action per step,
     ``replan_steps`` 1), the reference. With ``lead`` (a policy of the same action horizon)
     the first ``lead_chunks`` replans of every episode take its chunk instead, from the same
-    observation and noise.
+    observation and noise. With ``hold_gripper`` ("open" or "closed") every executed gripper
+    command is replaced by `HELD_GRIPPER`'s (recorded as executed); the arm's are the planner's.
     """
+    if hold_gripper is not None and hold_gripper not in HELD_GRIPPER:
+        raise ValueError(f"hold_gripper must be None or one of {tuple(HELD_GRIPPER)}, got {hold_gripper!r}")
     horizon = 1 if rpolicy is None else rpolicy.replan_steps
     if not 1 <= replan_steps <= horizon:
         raise ValueError(f"replan_steps={replan_steps} must be within 1..{horizon} (the action horizon)")
@@ -298,6 +307,8 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
                 disagreement.append(overlap[live[:, t]])
             chunk = new
         actions[:, t] = chunk[:, t % replan_steps]
+        if hold_gripper is not None:
+            actions[:, t, 6] = HELD_GRIPPER[hold_gripper]
         sim.step(actions[:, t])
         priv = sim.privileged()
         dist = np.linalg.norm(priv["pos"] - priv["eef"][:, None], axis=-1)  # (N, E)
@@ -328,11 +339,12 @@ def swap_statistics(swap: list) -> dict:
 def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: int = 10, seed: int = 42,
                       replan_steps: int = 5, noise: str = "fresh", num_steps: int | None = None,
                       noise_scale: float = 1.0, use_ema: bool = True, swap_instruction: bool = False,
-                      lead_dir=None, lead_chunks: int = 1) -> dict:
+                      lead_dir=None, lead_chunks: int = 1, hold_gripper: str | None = None) -> dict:
     """Rolls ``run_dir``'s policy out on one suite and returns the probe's report (see module
     doc); ``run_dir`` None: the scripted demonstrators (``replan_steps`` must be 1). With
     ``lead_dir`` the first ``lead_chunks`` chunks of every episode come from that checkpoint
-    (its own sampling steps, noise scale 1)."""
+    (its own sampling steps, noise scale 1). With ``hold_gripper`` ("open" or "closed") the
+    fingers are held so throughout (`probe_rollout`); the report records it as "gripper_held"."""
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
     if run_dir is None:
@@ -361,7 +373,8 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     start = time.perf_counter()
     rec = probe_rollout(suite, rpolicy, task_ids, flat, keys, replan_steps=replan_steps,
                         persistent_noise=noise == "persistent", swap_instruction=swap_instruction,
-                        lead=lead_rpolicy, lead_chunks=lead_chunks if lead_rpolicy is not None else 0)
+                        lead=lead_rpolicy, lead_chunks=lead_chunks if lead_rpolicy is not None else 0,
+                        hold_gripper=hold_gripper)
     seconds = time.perf_counter() - start
     summary = evaluate.summarize(suite, task_ids, rec.outcomes, seconds)
     # (grip, live, distance, min_target, first raised), one row per episode: pooled, and per task
@@ -379,6 +392,7 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
         "noise": noise, "episodes": len(task_ids),
         **({"lead": {"run": str(lead_dir), "policy": policy_name(_identity(lead_policy)), "chunks": lead_chunks}}
            if lead_policy is not None else {}),
+        **({"gripper_held": hold_gripper} if hold_gripper is not None else {}),
         "outcomes": {"successes": summary["successes"], **{k: summary[k] for k in evaluate.COUNTS}},
         "per_task": [{**{k: t[k] for k in ("task", "successes", *evaluate.COUNTS)},
                       "contact": contact_statistics(*(x[task_ids == i] for x in contact_inputs))}
@@ -426,17 +440,19 @@ def policy_name(report: dict) -> str:
     or drifting geometry (the scripted demonstrators with their version); "flow-10, demos of
     demonstrator 2" for a policy that learned from demos of a version after 1 (every result
     before session 31 learned from version 1's, and their rows stay as they were named);
-    "drift-pdtd after 1 flow-10 chunk" for a report whose first chunks came from a lead."""
+    "drift-pdtd after 1 flow-10 chunk" for a report whose first chunks came from a lead;
+    ", fingers held open" (or closed) for one whose gripper was held (`--hold-gripper`)."""
+    held = f", fingers held {report['gripper_held']}" if report.get("gripper_held") else ""
     if report["method"] == "expert":
         # reports from before the version was recorded (session 30) are all version 1's
-        return f"expert (demonstrator {report.get('demonstrator', 1)})"
+        return f"expert (demonstrator {report.get('demonstrator', 1)}){held}"
     name = method_name(report)
     if report.get("demonstrator") not in (None, 1):
         name += f", demos of demonstrator {report['demonstrator']}"
     lead = report.get("lead")
     if lead:
         name += f" after {lead['chunks']} {lead['policy']} chunk{'s' if lead['chunks'] > 1 else ''}"
-    return name
+    return name + held
 
 
 def _mean_std(values) -> str:
@@ -517,12 +533,12 @@ def handoff_table(reports: list[dict]) -> str:
     (z: two-proportion, follower against lead). Raises ValueError when a pair differs before
     the handoff (not the same episodes)."""
     alone = {(r["run"], r["seed"], r["replan_steps"], r["noise"]): r for r in reports
-             if not r.get("lead") and "first_step" in r and "instruction_swap" not in r}
+             if not r.get("lead") and "first_step" in r and "instruction_swap" not in r and not r.get("gripper_held")}
     rows: dict[tuple, list] = {}
     for r in reports:
         lead = r.get("lead")
         pair = lead and alone.get((lead["run"], r["seed"], r["replan_steps"], r["noise"]))
-        if not pair or "first_step" not in r:
+        if not pair or "first_step" not in r or r.get("gripper_held"):
             continue
         handoff = lead["chunks"] * r["replan_steps"]
         led, own = np.asarray(r["first_step"]["moved"]), np.asarray(pair["first_step"]["moved"])
@@ -639,6 +655,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lead", metavar="RUN",
                     help="another checkpoint that plans the first --lead-chunks chunks of every episode")
     ap.add_argument("--lead-chunks", type=int, default=1)
+    ap.add_argument("--hold-gripper", choices=tuple(HELD_GRIPPER),
+                    help="replace every executed gripper command by fully open or closed (the arm's stay the plan's)")
     ap.add_argument("--no-ema", action="store_true")
     ap.add_argument("--out", help="folder for closed_loop_r<R>_<noise>_seed<S>.json")
     args = ap.parse_args(argv)
@@ -682,10 +700,11 @@ def main(argv=None) -> int:
                                replan_steps=args.replan_steps, noise=args.noise, num_steps=args.num_steps,
                                noise_scale=args.noise_scale, use_ema=not args.no_ema,
                                swap_instruction=args.swap_instruction, lead_dir=args.lead,
-                               lead_chunks=args.lead_chunks)
+                               lead_chunks=args.lead_chunks, hold_gripper=args.hold_gripper)
     swap = "_swap" if args.swap_instruction else ""
     lead = f"_lead{args.lead_chunks}" if args.lead else ""
-    path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}{lead}_seed{args.seed}.json"
+    held = f"_held-{args.hold_gripper}" if args.hold_gripper else ""
+    path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}{lead}{held}_seed{args.seed}.json"
     path.write_text(json.dumps(report, indent=2))
     o, j = report["outcomes"], report["jumps"]
     print(f"{policy_name(report)}, {args.suite}, R = {args.replan_steps}, {args.noise} noise: "

@@ -309,6 +309,38 @@ def test_a_lead_plans_the_first_chunks_and_the_probed_policy_the_rest(tiny_run, 
         probe.main(["--checkpoint", str(tiny_run), "--lead", str(tiny_run), "--lead-chunks", "0", "--out", str(tmp_path)])
 
 
+def test_held_fingers_replace_the_executed_gripper_command_and_nothing_else(tiny_run, tmp_path):
+    """`--hold-gripper`: the executed gripper channel is the held command at every step while
+    the arm's commands are still the policy's (its first chunk, planned before the fingers
+    differ, is the same); the demonstrator with closed fingers cannot bring the end effector
+    within GRASP_M of a cube (the fingertips rest on it), so it grasps nothing."""
+    from driftjax.envs import make_suite
+    from driftjax.runtime import load_policy
+
+    policy = load_policy(tiny_run)
+    suite = make_suite("spatial", image_size=policy.model_config.image_size)
+    task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=5)
+    task_ids, keys = task_ids[:2], keys[:2]
+    flat = {k: v[:2] for k, v in flat.items()}
+    own = evaluate.vla_policy(policy, suite, replan_steps=policy.model_config.action_horizon)
+    free = probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5).actions
+    held = probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5, hold_gripper="open").actions
+    assert np.all(held[..., 6] == -1.0) and not np.all(free[..., 6] == -1.0)
+    np.testing.assert_array_equal(held[:, :5, :6], free[:, :5, :6])
+    with pytest.raises(ValueError, match="hold_gripper"):
+        probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5, hold_gripper="shut")
+
+    assert probe.main(["--expert", "--replan-steps", "1", "--hold-gripper", "closed", "--suite", "goal",
+                       "--episodes-per-task", "1", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "closed_loop_r1_fresh_held-closed_seed42.json").read_text())
+    assert report["gripper_held"] == "closed" and probe.policy_name(report).endswith(", fingers held closed")
+    assert report["outcomes"]["raised"] == 0 and report["contact"]["reached"] == 0
+    assert min(report["reach"]["closest_m"]) > probe.GRASP_M
+    # a held report is never a lead's own run in the handoff table
+    assert len(probe.handoff_table([report, {**report, "lead": {"run": None, "policy": "x", "chunks": 1}}])
+               .splitlines()) == 2
+
+
 def _handoff_report(run, moved_steps, lead=None):
     outcomes = {k: [-1] * len(moved_steps) for k in evaluate.OUTCOMES}
     outcomes["moved"] = list(moved_steps)
