@@ -166,6 +166,11 @@ def demonstration_reference(root) -> dict:
 
 REACH_M = (0.03, 0.05)  # closest-approach thresholds reported, metres (a cube is 4 cm across)
 GRASP_M, APPROACH_M = REACH_M  # a close within GRASP_M is at the object; APPROACH_M bounds the approach
+# Closed fingertips resting on a cube hold the end effector 3.1-3.2 cm from its centre (the
+# demonstrator with its fingers held closed never gets within GRASP_M): within REST_M an
+# approach has arrived whatever the fingers do, so a policy that closes on the way in is not
+# counted as one that never got there (`contact_table`).
+REST_M = 0.035
 
 
 def reach_statistics(min_target: np.ndarray, min_other: np.ndarray) -> dict:
@@ -562,6 +567,14 @@ def handoff_table(reports: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _reached_within(group: list[dict], metres: float) -> str:
+    """The episodes of the reports whose closest approach to the named object was within
+    ``metres``, summed ("—" unless every report has per-episode closest approaches)."""
+    if not all("closest_m" in g["reach"] for g in group):
+        return "—"
+    return str(sum(int((np.asarray(g["reach"]["closest_m"]) <= metres).sum()) for g in group))
+
+
 def _moved_not_reached(group: list[dict]) -> str:
     """The episodes of the reports that moved the named object but never came within GRASP_M
     of it, summed ("—" unless every report has per-episode closest approaches)."""
@@ -587,8 +600,9 @@ def approach_closed_without_pushes(report: dict) -> float | None:
 
 def contact_table(reports: list[dict]) -> str:
     """Markdown, one row per (policy, R, noise) of the reports with `contact_statistics`
-    (no instruction swap): the episodes that reached the named object, of those the ones
-    that raised it, and the episodes that moved it without reaching it (pushed or knocked
+    (no instruction swap): the episodes that reached the named object, those that came
+    within REST_M of it (where the reports have per-episode closest approaches: closed
+    fingers arrive there and no closer), of the reached the ones that raised it, and the episodes that moved it without reaching it (pushed or knocked
     from further than GRASP_M; where the report has per-episode closest approaches), summed
     over the reports (seeds); the rest as mean ± sample std over them, with, where reports
     carry contact per task, `approach_closed_without_pushes`."""
@@ -596,7 +610,8 @@ def contact_table(reports: list[dict]) -> str:
     for r in reports:
         if "contact" in r and "instruction_swap" not in r:
             rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
-    head = ["policy", "suite", "R", "noise", "runs", f"reached ≤ {GRASP_M * 100:g} cm", "raised of reached",
+    head = ["policy", "suite", "R", "noise", "runs", f"reached ≤ {GRASP_M * 100:g} cm",
+            f"within {REST_M * 100:g} cm (closed fingertips on it)", "raised of reached",
             "moved, not reached", "closes / episode", f"closes within {GRASP_M * 100:g} cm", f"approach steps (≤ {APPROACH_M * 100:g} cm, "
             "before the raise) / episode", "approach command open / between / closed"]
     # reports probed since session 32 carry contact per task: then the approach without pushes too
@@ -610,7 +625,7 @@ def contact_table(reports: list[dict]) -> str:
                              for k in ("open", "between", "closed"))
         reached = sum(x["reached"] for x in c)
         raised = sum(round(x["raised_of_reached"] * x["reached"]) for x in c if x["reached"])
-        cells = [f"{reached} of {sum(g['episodes'] for g in group)}",
+        cells = [f"{reached} of {sum(g['episodes'] for g in group)}", _reached_within(group, REST_M),
                  f"{raised} ({raised / reached:.2f})" if reached else "—", _moved_not_reached(group),
                  _mean_std(x["closes_per_episode"] for x in c),
                  _mean_std(x["closes_at_object"] for x in c), _mean_std(x["approach_steps"] for x in c), command]

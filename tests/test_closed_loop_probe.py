@@ -171,8 +171,9 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     c = report["contact"]
     raised = "—" if not c["reached"] else f"{round(c['raised_of_reached'] * c['reached'])} ({c['raised_of_reached']:.2f})"
     moved = np.asarray(report["first_step"]["moved"]) > 0
-    not_reached = int((moved & (np.asarray(report["reach"]["closest_m"]) > probe.GRASP_M)).sum())
-    assert len(row) == 1 and row[0].startswith(f"{start} {c['reached']} of 10 | {raised} | {not_reached} |")
+    closest = np.asarray(report["reach"]["closest_m"])
+    not_reached, resting = int((moved & (closest > probe.GRASP_M)).sum()), int((closest <= probe.REST_M).sum())
+    assert len(row) == 1 and row[0].startswith(f"{start} {c['reached']} of 10 | {resting} | {raised} | {not_reached} |")
     assert f"| {c['closes_per_episode']:.2f} |" in row[0]
     with pytest.raises(SystemExit):
         probe.main(["--table", str(tmp_path / "empty")])
