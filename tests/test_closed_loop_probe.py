@@ -367,23 +367,37 @@ def test_the_handoff_table_counts_what_each_policy_moves_after_the_handoff_from_
 
 
 def test_the_shipped_demonstrator_comparison_is_its_reports():
-    """docs/results/closed_loop_goal_d2: each policy of training seeds 42 and 43 trained on
-    version-1 and on version-2 demos (same recipe), probed on the same 500 episodes;
-    closed_loop.md is what --table makes of them (seeds pooled), and each version keeps its
-    own row."""
+    """docs/results/closed_loop_goal_d2: each policy of training seeds 42 and 43 (and 44 where
+    trained) on version-1 and on version-2 demos (same recipe), probed on the same 500
+    episodes, and again with its fingers held open (the demonstrator: held closed and open);
+    closed_loop.md is what --table makes of them (seeds pooled), each version and each hold
+    keeps its own row, and every held run has its free twin (the same checkpoint)."""
     folder = SHIPPED.parent / "closed_loop_goal_d2"
     reports = [json.loads(p.read_text()) for p in sorted(folder.rglob("closed_loop_*.json"))]
-    assert (folder / "closed_loop.md").read_text() == probe.report_tables(reports) + "\n"
+    text = (folder / "closed_loop.md").read_text()
+    assert text == probe.report_tables(reports) + "\n"
     assert {(r["seed"], r["episodes_per_task"], r["suite"], r["replan_steps"], r["noise"]) for r in reports} == \
         {(42, 50, "goal", 5, "fresh"), (42, 50, "goal", 1, "fresh")}
-    policies = [r for r in reports if r["method"] != "expert"]
+    free = [r for r in reports if r["method"] != "expert" and not r.get("gripper_held")]
     by_name = {}
-    for r in policies:
+    for r in free:
         by_name.setdefault(probe.method_name(r), []).append(r.get("demonstrator"))
-    assert by_name and all(sorted(v, key=str) == [2, 2, None, None] for v in by_name.values())  # 2 seeds
-    runs = {}
-    for r in policies:
-        runs.setdefault(probe.policy_name(r), set()).add(r["run"])
-    assert len(runs) == 2 * len(by_name) and all(len(v) == 2 for v in runs.values())  # versions never pooled
+    # every training seed of a method on both versions' demos: as many version-2 runs as version-1 ones, >= 2
+    assert by_name and all(v.count(2) == v.count(None) >= 2 and len(v) == 2 * v.count(2) for v in by_name.values())
+    runs = {}  # policy name -> (its method's number of training seeds, its runs)
+    for r in free:
+        runs.setdefault(probe.policy_name(r), (by_name[probe.method_name(r)].count(2), set()))[1].add(r["run"])
+    assert len(runs) == 2 * len(by_name) and all(len(v) == seeds for seeds, v in runs.values())  # versions never pooled
+    held = [r for r in reports if r.get("gripper_held")]
+    free_runs = {r["run"] for r in free}
+    assert {r["gripper_held"] for r in held if r["method"] != "expert"} == {"open"}
+    assert all(r["run"] in free_runs for r in held if r["method"] != "expert")  # each beside its free twin
+    expert = {r.get("gripper_held"): r for r in reports if r["method"] == "expert"}
+    assert set(expert) == {None, "open", "closed"}
+    # closed fingertips rest on a cube: none of the tasks that grasp first gets within GRASP_M (a push may)
+    grasps = [t for t in expert["closed"]["per_task"] if not t["task"].startswith("push")]
+    assert len(grasps) == 9 and sum(t["contact"]["reached"] for t in grasps) == 0
+    assert expert[None]["contact"]["reached"] > 400 and expert["open"]["contact"]["reached"] > 400
+    assert all(f"| {probe.policy_name(r)} |" in text for r in held)  # held rows apart from the free ones
     assert all("contact" in t for r in reports for t in r["per_task"])  # the push task can be read apart
-    assert "approach closed, tasks not begun by a push" in (folder / "closed_loop.md").read_text()
+    assert "approach closed, tasks not begun by a push" in text and "within 3.5 cm" in text
