@@ -61,6 +61,7 @@ import argparse
 import functools
 import json
 import pathlib
+import re
 import sys
 import time
 from typing import NamedTuple
@@ -415,6 +416,16 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     }
 
 
+_NUMBER_LIST = re.compile(r"\[\n\s+((?:-?[\d.eE+-]+,\n\s+)*-?[\d.eE+-]+)\n\s*\]")
+
+
+def report_json(report: dict) -> str:
+    """``report`` as indented JSON with each list of numbers on one line: the per-episode
+    lists (closest approaches, first steps) would otherwise take a line per episode."""
+    text = json.dumps(report, indent=2)
+    return _NUMBER_LIST.sub(lambda m: "[" + re.sub(r",\n\s+", ", ", m.group(1)) + "]", text)
+
+
 def _learned_from(run_dir) -> int | None:
     """The demonstrator version of the demos a run trained on; None where nothing records it
     (a dataset made elsewhere, or gone with a run older than the checkpoints' record)."""
@@ -720,7 +731,7 @@ def main(argv=None) -> int:
     lead = f"_lead{args.lead_chunks}" if args.lead else ""
     held = f"_held-{args.hold_gripper}" if args.hold_gripper else ""
     path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}{lead}{held}_seed{args.seed}.json"
-    path.write_text(json.dumps(report, indent=2))
+    path.write_text(report_json(report))
     o, j = report["outcomes"], report["jumps"]
     print(f"{policy_name(report)}, {args.suite}, R = {args.replan_steps}, {args.noise} noise: "
           f"{o['successes']}/{report['episodes']} success, {o['moved']} moved, {o['raised']} raised")

@@ -342,6 +342,16 @@ def test_held_fingers_replace_the_executed_gripper_command_and_nothing_else(tiny
                .splitlines()) == 2
 
 
+def test_a_report_is_written_with_its_number_lists_on_one_line():
+    report = {"reach": {"closest_m": [0.031, 1e-05, -2.5, 7]}, "first_step": {"moved": [-1, 12, 3]},
+              "per_task": [{"task": "a", "contact": {"approach_command": None}}], "name": "x"}
+    text = probe.report_json(report)
+    assert json.loads(text) == report
+    assert '"closest_m": [0.031, 1e-05, -2.5, 7]' in text and '"moved": [-1, 12, 3]' in text
+    # only the number lists fold (4 + 1 and 3 + 1 line breaks), the list of tasks keeps its lines
+    assert text.count("\n") == json.dumps(report, indent=2).count("\n") - 9
+
+
 def _handoff_report(run, moved_steps, lead=None):
     outcomes = {k: [-1] * len(moved_steps) for k in evaluate.OUTCOMES}
     outcomes["moved"] = list(moved_steps)
