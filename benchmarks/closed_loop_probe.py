@@ -549,7 +549,7 @@ def handoff_table(reports: list[dict]) -> str:
     (z: two-proportion, follower against lead). Raises ValueError when a pair differs before
     the handoff (not the same episodes)."""
     alone = {(r["run"], r["seed"], r["replan_steps"], r["noise"]): r for r in reports
-             if not r.get("lead") and "first_step" in r and "instruction_swap" not in r and not r.get("gripper_held")}
+             if not (r.get("lead") or r.get("gripper_held")) and "first_step" in r and "instruction_swap" not in r}
     rows: dict[tuple, list] = {}
     for r in reports:
         lead = r.get("lead")
