@@ -335,8 +335,11 @@ def test_held_fingers_replace_the_executed_gripper_command_and_nothing_else(tiny
                        "--episodes-per-task", "1", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "closed_loop_r1_fresh_held-closed_seed42.json").read_text())
     assert report["gripper_held"] == "closed" and probe.policy_name(report).endswith(", fingers held closed")
-    assert report["outcomes"]["raised"] == 0 and report["contact"]["reached"] == 0
-    assert min(report["reach"]["closest_m"]) > probe.GRASP_M
+    # one episode per task, in task order; a push approaches from behind and may come closer
+    grasps = [i for i, t in enumerate(report["per_task"]) if not t["task"].startswith("push")]
+    assert report["outcomes"]["raised"] == 0 and len(grasps) == 9
+    assert min(report["reach"]["closest_m"][i] for i in grasps) > probe.GRASP_M
+    assert sum(report["per_task"][i]["contact"]["reached"] for i in grasps) == 0
     # a held report is never a lead's own run in the handoff table
     assert len(probe.handoff_table([report, {**report, "lead": {"run": None, "policy": "x", "chunks": 1}}])
                .splitlines()) == 2
