@@ -13,6 +13,14 @@ from tests.benchmark_scripts import load_benchmark
 probe = load_benchmark("closed_loop_probe")
 
 
+def _episodes(suite, seed: int, keep):
+    """`evaluate.episode_table` of one episode per task, cut to the episodes ``keep``:
+    (task_ids, flat init states, keys), as the probe's rollout takes them."""
+    task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=seed)
+    keep = np.asarray(keep)
+    return task_ids[keep], {k: v[keep] for k, v in flat.items()}, keys[keep]
+
+
 def test_jumps_split_at_chunk_boundaries_and_skip_finished_steps():
     # Two episodes, R = 3: actions constant within each chunk, so every jump is a boundary's.
     chunks = np.array([[0.0, 0.3, -0.3], [0.1, 0.1, 0.5]])  # (N, chunks) translation value per chunk
@@ -106,10 +114,7 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
 
     policy = load_policy(tiny_run)
     suite = make_suite("spatial", image_size=policy.model_config.image_size)
-    task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=3)
-    keep = np.array([0, 4, 7])  # three tasks keep the test short
-    task_ids, keys = task_ids[keep], keys[keep]
-    flat = {k: v[keep] for k, v in flat.items()}
+    task_ids, flat, keys = _episodes(suite, 3, [0, 4, 7])  # three tasks keep the test short
     expected, _ = evaluate.rollout_c(suite, evaluate.vla_policy(policy, suite, replan_steps=5), task_ids, flat, keys)
     whole = evaluate.vla_policy(policy, suite, replan_steps=policy.model_config.action_horizon)
     rec = probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=5, swap_instruction=True)
@@ -183,10 +188,7 @@ def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_o
     from driftjax.envs import make_suite
 
     suite = make_suite("goal", image_size=32)
-    task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=5)
-    keep = np.array([0, 3, 7])  # a place on the plate, a stack and a push
-    task_ids, keys = task_ids[keep], keys[keep]
-    flat = {k: v[keep] for k, v in flat.items()}
+    task_ids, flat, keys = _episodes(suite, 5, [0, 3, 7])  # a place on the plate, a stack and a push
     expected, _ = evaluate.rollout_c(suite, None, task_ids, flat, keys, expert=True)
     rec = probe.probe_rollout(suite, None, task_ids, flat, keys, replan_steps=1)
     outcomes, actions, live, disagreement, near, other = rec[:6]
@@ -283,10 +285,7 @@ def test_a_lead_plans_the_first_chunks_and_the_probed_policy_the_rest(tiny_run, 
 
     policy, earlier = load_policy(tiny_run), load_policy(tiny_run, step=100)
     suite = make_suite("spatial", image_size=policy.model_config.image_size)
-    task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=5)
-    keep = np.array([1, 6])
-    task_ids, keys = task_ids[keep], keys[keep]
-    flat = {k: v[keep] for k, v in flat.items()}
+    task_ids, flat, keys = _episodes(suite, 5, [1, 6])
     horizon = policy.model_config.action_horizon
     own, other = (evaluate.vla_policy(p, suite, replan_steps=horizon) for p in (policy, earlier))
     rollout = lambda p, **kw: probe.probe_rollout(suite, p, task_ids, flat, keys, replan_steps=5, **kw)  # noqa: E731
@@ -320,9 +319,7 @@ def test_held_fingers_replace_the_executed_gripper_command_and_nothing_else(tiny
 
     policy = load_policy(tiny_run)
     suite = make_suite("spatial", image_size=policy.model_config.image_size)
-    task_ids, flat, keys = evaluate.episode_table(suite, 1, seed=5)
-    task_ids, keys = task_ids[:2], keys[:2]
-    flat = {k: v[:2] for k, v in flat.items()}
+    task_ids, flat, keys = _episodes(suite, 5, [0, 1])
     own = evaluate.vla_policy(policy, suite, replan_steps=policy.model_config.action_horizon)
     free = probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5).actions
     held = probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5, hold_gripper="open").actions
