@@ -53,6 +53,9 @@ led runs, the handoff table: each report records the control step at which every
 first held, so a led run and its lead's own run on the same episodes, identical up to the
 handoff, are compared on what each moves after it. Only the C backend: the probe records
 every executed action, which the MJX rollout keeps on the device.
+
+This file runs the rollouts and writes the reports; the figures are computed by
+``probe_statistics.py`` and the tables by ``probe_tables.py``.
 """
 
 from __future__ import annotations
@@ -72,161 +75,18 @@ import numpy as np
 
 from driftjax import evaluate
 from driftjax.compile_cache import enable_compilation_cache
-from driftjax.envs import cpu_sim, make_suite, tasks
+from driftjax.envs import cpu_sim, make_suite
 from driftjax.envs.expert import DEMONSTRATOR_VERSION
 from driftjax.runtime import load_policy
 from driftjax.train import TrainingError, run_demonstrator
-from chunk_diagnostics import method_name  # benchmarks/chunk_diagnostics.py, one name per method
-from cpu_study import two_proportion_z  # benchmarks/cpu_study.py, the study's z-tests
 from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is on sys.path
+from probe_statistics import (GRASP_M, GROUPS, contact_statistics, demonstration_reference, group_means,
+                              jump_statistics, reach_statistics, swap_statistics)
+from probe_tables import policy_name, report_tables
 
-# Channel groups of the 7-d action: end-effector translation, rotation, gripper.
-GROUPS = {"translation": slice(0, 3), "rotation": slice(3, 6), "gripper": slice(6, 7)}
 NOISE_MODES = ("fresh", "persistent")
 # `--hold-gripper`: the executed gripper command (the action's last channel, [-1, 1]) it forces
 HELD_GRIPPER = {"open": -1.0, "closed": 1.0}
-
-
-def _group_means(values: np.ndarray, weights: np.ndarray) -> dict[str, float | None]:
-    """values (M, 7), weights (M,) -> per group the weighted mean of |values| (None if no weight)."""
-    total = float(weights.sum())
-    out = {}
-    for name, sl in GROUPS.items():
-        out[name] = None if total == 0 else float((np.abs(values[:, sl]).mean(axis=1) * weights).sum() / total)
-    return out
-
-
-GRIP_BAND = 0.5  # |command| beyond which the gripper counts as commanded open (< 0) or closed (> 0)
-
-
-def gripper_crossings(grip: np.ndarray, live: np.ndarray) -> np.ndarray:
-    """(N, T) gripper commands in [-1, 1], (N, T) live mask -> (N, T) int8: +1 at each live step
-    whose command crosses from open (< -GRIP_BAND) to closed (> +GRIP_BAND), -1 back, 0
-    otherwise (a hysteresis: noise around one side, or wavering inside the band, never counts;
-    the first command outside the band sets the side and is no crossing)."""
-    n, t = grip.shape
-    side = np.zeros(n, np.int8)  # 0 until the first command outside the band
-    events = np.zeros((n, t), np.int8)
-    for i in range(t):
-        now = np.where(grip[:, i] > GRIP_BAND, 1, np.where(grip[:, i] < -GRIP_BAND, -1, 0)).astype(np.int8)
-        now = np.where(live[:, i], now, 0)
-        events[:, i] = np.where((now != 0) & (side != 0) & (now != side), now, 0)
-        side = np.where(now != 0, now, side)
-    return events
-
-
-def gripper_switches(grip: np.ndarray, live: np.ndarray) -> np.ndarray:
-    """(N, T) gripper commands, (N, T) live mask -> (N,) int: `gripper_crossings` either way."""
-    return (gripper_crossings(grip, live) != 0).sum(axis=1)
-
-
-def jump_statistics(actions: np.ndarray, live: np.ndarray, replan_steps: int) -> dict:
-    """Executed-action jumps at chunk boundaries and within chunks.
-
-    Args:
-      actions: (N, T, 7) executed actions (episode n's step t).
-      live: (N, T) bool, the steps each episode was still running (a jump counts when both
-        of its steps were).
-      replan_steps: R; a new chunk starts at every step t with t % R == 0.
-    Returns:
-      {"within", "boundary", "ratio"}: each per group of ``GROUPS``; "ratio" is
-      boundary / within (None where either is missing or within is 0), and
-      "gripper_switches_per_episode": `gripper_switches` over the live steps, mean per episode.
-    """
-    actions, live = np.asarray(actions, np.float64), np.asarray(live, bool)
-    n, t = live.shape
-    diffs = (actions[:, 1:] - actions[:, :-1]).reshape(-1, actions.shape[-1])  # jump into step 1..T-1
-    both = (live[:, 1:] & live[:, :-1]).reshape(-1)
-    boundary = np.broadcast_to(np.arange(1, t) % replan_steps == 0, (n, t - 1)).reshape(-1)
-    within = _group_means(diffs, (both & ~boundary).astype(np.float64))
-    at_boundary = _group_means(diffs, (both & boundary).astype(np.float64))
-    ratio = {k: (None if at_boundary[k] is None or not within[k] else at_boundary[k] / within[k]) for k in GROUPS}
-    switches = gripper_switches(actions[..., 6], live)
-    return {"within": within, "boundary": at_boundary, "ratio": ratio,
-            "gripper_switches_per_episode": float(switches.mean()) if n else 0.0}
-
-
-def demonstration_reference(root) -> dict:
-    """The same figures for a LeRobot dataset's demonstrations (actions under ``"actions"``):
-    every step-to-step jump counts as "within" (a demonstrator has no chunks), and the
-    gripper switches per episode; what a policy that moves like its demos would show."""
-    from driftjax.data.lerobot import LeRobotDataset  # noqa: PLC0415
-
-    ds = LeRobotDataset(root, keys=["actions"])
-    actions = ds.numeric("actions")
-    diffs, switches = [], []
-    for ep in ds.episodes:
-        a = np.asarray(actions[ep.start: ep.start + ep.length], np.float64)
-        diffs.append(a[1:, :7] - a[:-1, :7])
-        switches.append(gripper_switches(a[None, :, 6], np.ones((1, len(a)), bool))[0])
-    diffs = np.concatenate(diffs)
-    return {"benchmark": "closed_loop_probe", "demonstrations": str(root), "episodes": ds.num_episodes,
-            "jumps": {"within": _group_means(diffs, np.ones(len(diffs))),
-                      "gripper_switches_per_episode": float(np.mean(switches))}}
-
-
-REACH_M = (0.03, 0.05)  # closest-approach thresholds reported, metres (a cube is 4 cm across)
-GRASP_M, APPROACH_M = REACH_M  # a close within GRASP_M is at the object; APPROACH_M bounds the approach
-# Closed fingertips resting on a cube hold the end effector 3.1-3.2 cm from its centre (the
-# demonstrator with its fingers held closed never gets within GRASP_M): within REST_M an
-# approach has arrived whatever the fingers do, so a policy that closes on the way in is not
-# counted as one that never got there (`contact_table`).
-REST_M = 0.035
-
-
-def reach_statistics(min_target: np.ndarray, min_other: np.ndarray) -> dict:
-    """Per-episode closest approaches (N,) in metres (``min_other`` inf where the scene has
-    no other movable object) -> median to the named object, the fraction of episodes within
-    each of ``REACH_M`` of it, the fraction that came closer to another object than to it,
-    and "closest_m": each episode's closest approach to it, so other outcomes can be split by
-    it (`contact_table`'s moved without reaching)."""
-    min_target, min_other = np.asarray(min_target, np.float64), np.asarray(min_other, np.float64)
-    return {"median_m": float(np.median(min_target)),
-            "within": {f"{r:g}": float((min_target <= r).mean()) for r in REACH_M},
-            "closer_to_other": float((min_other < min_target).mean()),
-            "closest_m": min_target.tolist()}
-
-
-def contact_statistics(grip: np.ndarray, live: np.ndarray, distance: np.ndarray, min_target: np.ndarray,
-                       first_raised: np.ndarray) -> dict:
-    """What happens at the named object (see the module doc's **contact**).
-
-    Args:
-      grip: (N, T) executed gripper commands in [-1, 1].
-      live: (N, T) bool, the steps each episode was still running.
-      distance: (N, T) end effector to the named object when each step's command was
-        issued, metres.
-      min_target: (N,) closest approach while live (`reach_statistics`'), metres.
-      first_raised: (N,) control steps run when the named object was first raised, -1 never
-        (`ProbeRollout.first_step`'s ``raised`` column).
-    Returns:
-      {"reached": episodes within GRASP_M, "raised_of_reached": the fraction of those that
-      raised it (None if none reached), "closes_per_episode", "closes_at_object": the fraction
-      of open-to-closed crossings issued within GRASP_M (None if none), "approach_steps": live
-      steps within APPROACH_M before the first raise, per episode, "approach_command": of
-      those steps the fractions commanded {"open", "between", "closed"} (None if none)}.
-    """
-    grip, live, distance = np.asarray(grip, np.float64), np.asarray(live, bool), np.asarray(distance, np.float64)
-    n, t = live.shape
-    reached = np.asarray(min_target) <= GRASP_M
-    raised = np.asarray(first_raised) > 0
-    closes = gripper_crossings(grip, live) > 0
-    before_raise = np.where(raised[:, None], np.arange(t)[None] < np.asarray(first_raised)[:, None], True)
-    approach = live & before_raise & (distance <= APPROACH_M)
-    sides = {"open": grip < -GRIP_BAND, "between": np.abs(grip) <= GRIP_BAND, "closed": grip > GRIP_BAND}
-    return {"reached": int(reached.sum()),
-            "raised_of_reached": float((raised & reached).sum() / reached.sum()) if reached.any() else None,
-            "closes_per_episode": float(closes.sum() / n) if n else 0.0,
-            "closes_at_object": float((closes & (distance <= GRASP_M)).sum() / closes.sum()) if closes.any() else None,
-            "approach_steps": float(approach.sum() / n) if n else 0.0,
-            "approach_command": ({k: float((v & approach).sum() / approach.sum()) for k, v in sides.items()}
-                                 if approach.any() else None)}
-
-
-# Episode-time bins (control steps) of the closed-loop instruction swap: the first chunk, drawn
-# in a state like the demonstrations' first, and later ones, in states of the policy's making.
-SWAP_BINS = ((0, 1), (1, 50), (50, 150), (150, 10**9))
-SWAP_BIN_LABELS = tuple(f"{lo}-{hi}" if hi < 10**9 else f"{lo}-" for lo, hi in SWAP_BINS)  # report keys
 
 
 class ProbeRollout(NamedTuple):
@@ -331,16 +191,6 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
                         target_distance, swap, first_step)
 
 
-def swap_statistics(swap: list) -> dict:
-    """`ProbeRollout.swap` -> per ``SWAP_BINS`` bin ("t0-t1"): per group the mean
-    |chunk - swapped chunk| (action units: the [-1, 1] commands) and the number of chunks compared."""
-    out = {}
-    for (lo, hi), label in zip(SWAP_BINS, SWAP_BIN_LABELS):
-        rows = [r for t, r in swap if lo <= t < hi]
-        rows = np.concatenate(rows) if rows else np.zeros((0, 7))
-        out[label] = {"chunks": int(len(rows)), **_group_means(rows, np.ones(len(rows)))}
-    return out
-
 
 def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: int = 10, seed: int = 42,
                       replan_steps: int = 5, noise: str = "fresh", num_steps: int | None = None,
@@ -404,7 +254,7 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
                       "contact": contact_statistics(*(x[task_ids == i] for x in contact_inputs))}
                      for i, t in enumerate(summary["tasks"])],
         "jumps": jump_statistics(rec.actions, rec.live, replan_steps),
-        "replan_disagreement": _group_means(rec.disagreement, np.ones(len(rec.disagreement))),
+        "replan_disagreement": group_means(rec.disagreement, np.ones(len(rec.disagreement))),
         "replans_compared": int(len(rec.disagreement)),
         "reach": reach_statistics(rec.min_target, rec.min_other),
         "contact": contact_statistics(*contact_inputs),
@@ -449,214 +299,6 @@ def _fmt(x) -> str:
 
 def _pct(x) -> str:
     return "—" if x is None else f"{100 * x:.0f}%"
-
-
-def policy_name(report: dict) -> str:
-    """"flow-10", "drift-pdtd", "expert (demonstrator 2)", ...: the method, with the flow steps
-    or drifting geometry (the scripted demonstrators with their version); "flow-10, demos of
-    demonstrator 2" for a policy that learned from demos of a version after 1 (every result
-    before session 31 learned from version 1's, and their rows stay as they were named);
-    "drift-pdtd after 1 flow-10 chunk" for a report whose first chunks came from a lead;
-    ", fingers held open" (or closed) for one whose gripper was held (`--hold-gripper`)."""
-    held = f", fingers held {report['gripper_held']}" if report.get("gripper_held") else ""
-    if report["method"] == "expert":
-        # reports from before the version was recorded (session 30) are all version 1's
-        return f"expert (demonstrator {report.get('demonstrator', 1)}){held}"
-    name = method_name(report)
-    if report.get("demonstrator") not in (None, 1):
-        name += f", demos of demonstrator {report['demonstrator']}"
-    lead = report.get("lead")
-    if lead:
-        name += f" after {lead['chunks']} {lead['policy']} chunk{'s' if lead['chunks'] > 1 else ''}"
-    return name + held
-
-
-def _mean_std(values) -> str:
-    values = [v for v in values if v is not None]
-    if not values:
-        return "—"
-    sd = f" ± {np.std(values, ddof=1):.2f}" if len(values) > 1 else ""
-    return f"{np.mean(values):.2f}{sd}"
-
-
-def _row_order(item):
-    """Sort key of a ``((name, R, noise, suite), reports)`` table row: a policy alone, then
-    led by another for more and more chunks."""
-    (_, r, noise, suite), group = item
-    lead = group[0].get("lead")
-    return (policy_name({**group[0], "lead": None}), lead["policy"] if lead else "", lead["chunks"] if lead else 0,
-            r, noise, suite)
-
-
-def table(reports: list[dict]) -> str:
-    """Markdown, one row per (policy, R, noise): outcomes summed over the reports (seeds),
-    the probe's figures (translation channels; the gripper's switches; reach, where measured)
-    as mean ± sample std over them. A scripted expert acts every step: all its jumps are
-    boundaries'. Reports with the instruction swap are `swap_table`'s (their episodes are
-    the same as without it)."""
-    rows: dict[tuple, list[dict]] = {}
-    for r in reports:
-        if "instruction_swap" in r:
-            continue
-        rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
-    head = ["policy", "suite", "R", "noise", "runs", "success / moved / raised / other raised",
-            "jump within chunks (transl.)", "jump at boundaries (transl.)", "replan disagreement (transl.)",
-            "gripper switches / episode", "reached ≤ 3 cm", "closer to another object"]
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-
-    for (name, r, noise, suite), group in sorted(rows.items(), key=_row_order):
-        counts = [sum(g["outcomes"][k] for g in group) for k in ("successes", *evaluate.COUNTS[:3])]
-        episodes = sum(g["episodes"] for g in group)
-        cells = [
-            _mean_std(g["jumps"]["within"]["translation"] for g in group),
-            _mean_std(g["jumps"]["boundary"]["translation"] for g in group),
-            _mean_std(g["replan_disagreement"]["translation"] for g in group),
-            _mean_std(g["jumps"]["gripper_switches_per_episode"] for g in group),
-            _mean_std(g["reach"]["within"]["0.03"] if "reach" in g else None for g in group),
-            _mean_std(g["reach"]["closer_to_other"] if "reach" in g else None for g in group),
-        ]
-        lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' / '.join(map(str, counts))} of {episodes} "
-                     f"| {' | '.join(cells)} |")
-    return "\n".join(lines)
-
-
-def swap_table(reports: list[dict]) -> str:
-    """Markdown, one row per policy of the reports with the instruction swap: mean |chunk -
-    swapped chunk| on the translation channels per episode-time bin, mean ± sample std over
-    the reports (seeds), and the later bins relative to the first chunk's."""
-    rows: dict[tuple, list[dict]] = {}
-    for r in reports:
-        if "instruction_swap" in r:
-            rows.setdefault((policy_name(r), r["suite"], r["replan_steps"], r["noise"]), []).append(r)
-    bins = SWAP_BIN_LABELS
-    head = ["policy", "suite", "R", "noise", "runs", *(f"steps {b}" for b in bins), *(f"{b} / first" for b in bins[1:])]
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-    for (name, suite, r, noise), group in sorted(rows.items()):
-        value = lambda g, b: g["instruction_swap"][b]["translation"]  # noqa: E731
-        cells = [_mean_std(value(g, b) for g in group) for b in bins]
-        cells += [_mean_std(value(g, b) / value(g, bins[0]) if value(g, b) is not None and value(g, bins[0]) else None
-                            for g in group) for b in bins[1:]]
-        lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' | '.join(cells)} |")
-    return "\n".join(lines)
-
-
-def handoff_table(reports: list[dict]) -> str:
-    """Markdown, one row per (follower, lead, lead chunks K): the follower's run with the lead
-    paired with the lead's own run on the same episodes (same seed, R and noise). Both run
-    the same steps up to the handoff at step K·R, so the row counts, pooled over the pairs
-    (seeds), the episodes that had not moved the named object by then, and of those how many
-    the lead moved afterwards on its own and how many the follower did from the same states
-    (z: two-proportion, follower against lead). Raises ValueError when a pair differs before
-    the handoff (not the same episodes)."""
-    alone = {(r["run"], r["seed"], r["replan_steps"], r["noise"]): r for r in reports
-             if not (r.get("lead") or r.get("gripper_held")) and "first_step" in r and "instruction_swap" not in r}
-    rows: dict[tuple, list] = {}
-    for r in reports:
-        lead = r.get("lead")
-        pair = lead and alone.get((lead["run"], r["seed"], r["replan_steps"], r["noise"]))
-        if not pair or "first_step" not in r or r.get("gripper_held"):
-            continue
-        handoff = lead["chunks"] * r["replan_steps"]
-        led, own = np.asarray(r["first_step"]["moved"]), np.asarray(pair["first_step"]["moved"])
-        early = (own > 0) & (own <= handoff)
-        if not np.array_equal(early, (led > 0) & (led <= handoff)) or r["episodes"] != pair["episodes"]:
-            raise ValueError(f"{r['run']} led by {lead['run']}: the two runs differ before the handoff at step "
-                             f"{handoff}; they are not the same episodes")
-        key = (policy_name({**r, "lead": None}), lead["policy"], lead["chunks"], r["replan_steps"], r["noise"])
-        rows.setdefault(key, []).append((int(early.sum()), int((~early).sum()), int((own > handoff).sum()),
-                                         int((led > handoff).sum())))
-    head = ["follower", "lead", "lead chunks", "handoff step", "pairs", "moved by the handoff", "not yet moved",
-            "moved after it: lead on its own", "moved after it: follower", "z"]
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-    for (follower, lead, k, r, noise), group in sorted(rows.items()):
-        early, left, own_after, led_after = (sum(g[i] for g in group) for i in range(4))
-        undefined = own_after + led_after in (0, 2 * left)  # both rates 0 or both 1: no z
-        z = None if undefined else two_proportion_z(led_after, left, own_after, left)
-        lines.append(f"| {follower} | {lead} | {k} | {k * r} | {len(group)} | {early} | {left} | "
-                     f"{own_after} ({own_after / left:.2f}) | {led_after} ({led_after / left:.2f}) | "
-                     f"{'—' if z is None else f'{z:+.1f}'} |")
-    return "\n".join(lines)
-
-
-def _reached_within(group: list[dict], metres: float) -> str:
-    """The episodes of the reports whose closest approach to the named object was within
-    ``metres``, summed ("—" unless every report has per-episode closest approaches)."""
-    if not all("closest_m" in g["reach"] for g in group):
-        return "—"
-    return str(sum(int((np.asarray(g["reach"]["closest_m"]) <= metres).sum()) for g in group))
-
-
-def _moved_not_reached(group: list[dict]) -> str:
-    """The episodes of the reports that moved the named object but never came within GRASP_M
-    of it, summed ("—" unless every report has per-episode closest approaches)."""
-    if not all("closest_m" in g["reach"] and "first_step" in g for g in group):
-        return "—"
-    return str(sum(int(((np.asarray(g["first_step"]["moved"]) > 0) & (np.asarray(g["reach"]["closest_m"]) > GRASP_M)).sum())
-                   for g in group))
-
-
-def approach_closed_without_pushes(report: dict) -> float | None:
-    """The closed share of the approach command (`contact_statistics`) over the report's
-    tasks whose first goal is no push, weighted by their approach steps: a push approaches
-    with closed fingers by design (docs/envs.md, "Scripted demonstrators"), so this is the
-    share that says where a policy closes on the way to a grasp. None where the report has
-    no per-task contact (probed before session 32) or no such approach step."""
-    if not all("contact" in t for t in report["per_task"]):
-        return None
-    pushes = {t.name for t in tasks.suite_spec(report["suite"]).tasks if t.goals[0][0] == tasks.PUSH}
-    kept = [t["contact"] for t in report["per_task"] if t["task"] not in pushes and t["contact"]["approach_command"]]
-    steps = sum(c["approach_steps"] for c in kept)
-    return sum(c["approach_steps"] * c["approach_command"]["closed"] for c in kept) / steps if steps else None
-
-
-def contact_table(reports: list[dict]) -> str:
-    """Markdown, one row per (policy, R, noise) of the reports with `contact_statistics`
-    (no instruction swap): the episodes that reached the named object, those that came
-    within REST_M of it (where the reports have per-episode closest approaches: closed
-    fingers arrive there and no closer), of the reached the ones that raised it, and the episodes that moved it without reaching it (pushed or knocked
-    from further than GRASP_M; where the report has per-episode closest approaches), summed
-    over the reports (seeds); the rest as mean ± sample std over them, with, where reports
-    carry contact per task, `approach_closed_without_pushes`."""
-    rows: dict[tuple, list[dict]] = {}
-    for r in reports:
-        if "contact" in r and "instruction_swap" not in r:
-            rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
-    head = ["policy", "suite", "R", "noise", "runs", f"reached ≤ {GRASP_M * 100:g} cm",
-            f"within {REST_M * 100:g} cm (closed fingertips on it)", "raised of reached",
-            "moved, not reached", "closes / episode", f"closes within {GRASP_M * 100:g} cm", f"approach steps (≤ {APPROACH_M * 100:g} cm, "
-            "before the raise) / episode", "approach command open / between / closed"]
-    # reports probed since session 32 carry contact per task: then the approach without pushes too
-    per_task = any(approach_closed_without_pushes(g) is not None for group in rows.values() for g in group)
-    head += ["approach closed, tasks not begun by a push"] if per_task else []
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-
-    for (name, r, noise, suite), group in sorted(rows.items(), key=_row_order):
-        c = [g["contact"] for g in group]
-        command = " / ".join(_mean_std(x["approach_command"][k] if x["approach_command"] else None for x in c)
-                             for k in ("open", "between", "closed"))
-        reached = sum(x["reached"] for x in c)
-        raised = sum(round(x["raised_of_reached"] * x["reached"]) for x in c if x["reached"])
-        cells = [f"{reached} of {sum(g['episodes'] for g in group)}", _reached_within(group, REST_M),
-                 f"{raised} ({raised / reached:.2f})" if reached else "—", _moved_not_reached(group),
-                 _mean_std(x["closes_per_episode"] for x in c),
-                 _mean_std(x["closes_at_object"] for x in c), _mean_std(x["approach_steps"] for x in c), command]
-        cells += [_mean_std(approach_closed_without_pushes(g) for g in group)] if per_task else []
-        lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {' | '.join(cells)} |")
-    return "\n".join(lines)
-
-
-def report_tables(reports: list[dict]) -> str:
-    """What ``--table`` writes: `table`, then `contact_table` if any report has the contact
-    figures, `swap_table` if any has the swap and `handoff_table` if any has a lead."""
-    text = table(reports)
-    if any("contact" in r for r in reports):
-        text += "\n\nAt the named object:\n\n" + contact_table(reports)
-    if any("instruction_swap" in r for r in reports):
-        text += "\n\nInstruction swap in closed loop:\n\n" + swap_table(reports)
-    if any(r.get("lead") for r in reports):
-        text += "\n\nAfter the handoff from a lead, against the lead on its own from the same states:\n\n" + \
-            handoff_table(reports)
-    return text
 
 
 def main(argv=None) -> int:

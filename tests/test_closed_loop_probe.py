@@ -1,5 +1,5 @@
-"""benchmarks/closed_loop_probe.py: its statistics on hand-made actions, and its rollout
-against the evaluator's on the same episodes."""
+"""benchmarks/closed_loop_probe.py: its statistics (probe_statistics.py) on hand-made actions,
+its rollout against the evaluator's on the same episodes, and its tables (probe_tables.py)."""
 
 import json
 import pathlib
@@ -11,6 +11,8 @@ from driftjax import evaluate
 from tests.benchmark_scripts import load_benchmark
 
 probe = load_benchmark("closed_loop_probe")
+probe_stats = load_benchmark("probe_statistics")
+probe_tables = load_benchmark("probe_tables")
 
 
 def _episodes(suite, seed: int, keep):
@@ -29,7 +31,7 @@ def test_jumps_split_at_chunk_boundaries_and_skip_finished_steps():
     actions[..., 3:6] = 0.2 * np.arange(9)[None, :, None]  # rotation ramps by 0.2 every step
     live = np.ones((2, 9), bool)
     live[1, 6:] = False  # episode 1 ended after step 5: its jump into step 6 does not count
-    stats = probe.jump_statistics(actions, live, replan_steps=3)
+    stats = probe_stats.jump_statistics(actions, live, replan_steps=3)
     # boundaries at steps 3 and 6: |0.3-0|, |-0.3-0.3| for episode 0; |0.1-0.1| for episode 1
     assert stats["boundary"]["translation"] == pytest.approx((0.3 + 0.6 + 0.0) / 3)
     assert stats["within"]["translation"] == pytest.approx(0.0)
@@ -44,14 +46,14 @@ def test_gripper_switches_count_crossings_of_the_band_only():
                      [1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0]])  # 7, but only 4 live steps: 3
     live = np.ones_like(grip, bool)
     live[2, 4:] = False
-    assert probe.gripper_switches(grip, live).tolist() == [2, 0, 3]
+    assert probe_stats.gripper_switches(grip, live).tolist() == [2, 0, 3]
 
 
 def test_gripper_crossings_mark_each_close_and_open_at_its_step():
     grip = np.array([[-1.0, 0.2, 1.0, 0.9, -0.8, 1.0], [1.0, 0.0, 1.0, -1.0, -1.0, 1.0]])
     live = np.ones_like(grip, bool)
     live[1, 5] = False  # the close at episode 1's last step came after it ended
-    assert probe.gripper_crossings(grip, live).tolist() == [[0, 0, 1, 0, -1, 1], [0, 0, 0, -1, 0, 0]]
+    assert probe_stats.gripper_crossings(grip, live).tolist() == [[0, 0, 1, 0, -1, 1], [0, 0, 0, -1, 0, 0]]
 
 
 def test_contact_statistics_split_closes_and_the_approach_by_distance_and_the_first_raise():
@@ -65,7 +67,7 @@ def test_contact_statistics_split_closes_and_the_approach_by_distance_and_the_fi
                          [0.2, 0.2, 0.2, 0.2, 0.2, 0.2]])
     live = np.ones_like(grip, bool)
     live[2, 2:] = False  # only its first close (step 1, 20 cm away) counts
-    stats = probe.contact_statistics(grip, live, distance, min_target=distance.min(axis=1),
+    stats = probe_stats.contact_statistics(grip, live, distance, min_target=distance.min(axis=1),
                                      first_raised=np.array([3, -1, -1]))
     assert stats["reached"] == 1 and stats["raised_of_reached"] == 1.0
     assert stats["closes_per_episode"] == pytest.approx(4 / 3)  # steps 2 and 5, step 3, step 1
@@ -74,7 +76,7 @@ def test_contact_statistics_split_closes_and_the_approach_by_distance_and_the_fi
     # at 3 steps run); episode 1 steps 2 and 3 (never raised)
     assert stats["approach_steps"] == pytest.approx(4 / 3)
     assert stats["approach_command"] == pytest.approx({"open": 0.0, "between": 0.5, "closed": 0.5})
-    none = probe.contact_statistics(grip[:1, :2] * 0 - 1, live[:1, :2], distance[:1, :2] + 1, np.array([1.0]),
+    none = probe_stats.contact_statistics(grip[:1, :2] * 0 - 1, live[:1, :2], distance[:1, :2] + 1, np.array([1.0]),
                                     np.array([-1]))
     assert none["raised_of_reached"] is None and none["closes_at_object"] is None and none["approach_command"] is None
 
@@ -86,19 +88,19 @@ def test_the_approach_without_pushes_leaves_out_the_tasks_begun_by_a_push():
 
     report = {"suite": "goal", "per_task": [task("push_blue_cube_to_zone", 10.0, 1.0), task("put_red_cube_on_plate", 30.0, 0.2),
                                             task("stack_red_on_green", 10.0, 0.6), task("put_red_cube_in_basket", 0.0, 0.0)]}
-    assert probe.approach_closed_without_pushes(report) == pytest.approx((30 * 0.2 + 10 * 0.6) / 40)
+    assert probe_tables.approach_closed_without_pushes(report) == pytest.approx((30 * 0.2 + 10 * 0.6) / 40)
     # long's push begins a two-stage task; its other tasks count
     long = {"suite": "long", "per_task": [task("push_blue_to_zone_red_on_plate", 5.0, 1.0), task("x", 5.0, 0.0)]}
-    assert probe.approach_closed_without_pushes(long) == 0.0
-    assert probe.approach_closed_without_pushes({"suite": "goal", "per_task": [{"task": "x"}]}) is None  # older report
+    assert probe_tables.approach_closed_without_pushes(long) == 0.0
+    assert probe_tables.approach_closed_without_pushes({"suite": "goal", "per_task": [{"task": "x"}]}) is None  # older report
     only_push = {"suite": "goal", "per_task": [task("push_blue_cube_to_zone", 10.0, 1.0)]}
-    assert probe.approach_closed_without_pushes(only_push) is None
+    assert probe_tables.approach_closed_without_pushes(only_push) is None
 
 
 def test_reach_statistics_count_closest_approaches():
     near = np.array([0.01, 0.04, 0.2, 0.03])
     other = np.array([0.05, 0.02, np.inf, 0.03])  # episode 1 came closer to another object; a tie is not closer
-    stats = probe.reach_statistics(near, other)
+    stats = probe_stats.reach_statistics(near, other)
     assert stats["median_m"] == pytest.approx(0.035)
     assert stats["within"] == {"0.03": 0.5, "0.05": 0.75}
     assert stats["closer_to_other"] == 0.25
@@ -138,7 +140,7 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     # leaves what runs alone (the outcomes above are the evaluator's)
     assert [t for t, _ in rec.swap] == list(range(0, actions.shape[1], 5))
     assert sum(len(rows) for _, rows in rec.swap) == live[:, ::5].sum() and all(r.shape[1] == 7 for _, r in rec.swap)
-    stats = probe.swap_statistics(rec.swap)
+    stats = probe_stats.swap_statistics(rec.swap)
     assert stats["0-1"]["chunks"] == 3 and stats["0-1"]["translation"] > 0
     persistent = probe.probe_rollout(suite, whole, task_ids, flat, keys, replan_steps=5,
                                      persistent_noise=True).actions
@@ -154,10 +156,10 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     report = json.loads((tmp_path / "closed_loop_r10_fresh_seed42.json").read_text())
     assert report["episodes"] == 10 and report["replan_steps"] == 10 and report["replans_compared"] == 0
     assert report["replan_disagreement"]["translation"] is None  # R = H: no overlap to compare
-    assert set(report["jumps"]["boundary"]) == set(probe.GROUPS)
+    assert set(report["jumps"]["boundary"]) == set(probe_stats.GROUPS)
 
     # the demos it learned from record no demonstrator (synthetic data): the bare method name
-    assert report["demonstrator"] is None and probe.policy_name(report) == probe.method_name(report)
+    assert report["demonstrator"] is None and probe_tables.policy_name(report) == probe_tables.method_name(report)
 
     # --table pools the reports under a folder into one row per (policy, R, noise); a policy
     # that learned from another demonstrator's demos gets a row of its own
@@ -165,10 +167,10 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     (tmp_path / "later").mkdir()
     (tmp_path / "later" / "closed_loop_r10_fresh_seed42.json").write_text(json.dumps(later))
     assert probe.main(["--table", str(tmp_path)]) == 0
-    assert f"| {probe.policy_name(report)}, demos of demonstrator 2 | spatial | 10 | fresh | 1 |" in (
+    assert f"| {probe_tables.policy_name(report)}, demos of demonstrator 2 | spatial | 10 | fresh | 1 |" in (
         tmp_path / "closed_loop.md").read_text()
     main_table, contact_table = (tmp_path / "closed_loop.md").read_text().split("\n\nAt the named object:\n\n")
-    start = f"| {probe.policy_name(report)} | spatial | 10 | fresh | 1 |"
+    start = f"| {probe_tables.policy_name(report)} | spatial | 10 | fresh | 1 |"
     row = [line for line in main_table.splitlines() if line.startswith(start)]
     o = report["outcomes"]
     assert len(row) == 1 and f"{o['successes']} / {o['moved']} / {o['raised']} / {o['other_raised']} of 10" in row[0]
@@ -177,7 +179,7 @@ def test_the_probe_rolls_out_what_the_evaluator_does(tiny_run, tmp_path):
     raised = "—" if not c["reached"] else f"{round(c['raised_of_reached'] * c['reached'])} ({c['raised_of_reached']:.2f})"
     moved = np.asarray(report["first_step"]["moved"]) > 0
     closest = np.asarray(report["reach"]["closest_m"])
-    not_reached, resting = int((moved & (closest > probe.GRASP_M)).sum()), int((closest <= probe.REST_M).sum())
+    not_reached, resting = int((moved & (closest > probe_stats.GRASP_M)).sum()), int((closest <= probe_tables.REST_M).sum())
     assert len(row) == 1 and row[0].startswith(f"{start} {c['reached']} of 10 | {resting} | {raised} | {not_reached} |")
     assert f"| {c['closes_per_episode']:.2f} |" in row[0]
     with pytest.raises(SystemExit):
@@ -202,7 +204,7 @@ def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_o
     assert np.all(near < 0.03) and np.all(near < other)
     # the demonstrator closes once, at its cube, to place it, and raises it; the push keeps
     # its fingers closed from the first step (no crossing) and slides its cube, never raised
-    contact = probe.contact_statistics(actions[..., 6], live, rec.target_distance, near,
+    contact = probe_stats.contact_statistics(actions[..., 6], live, rec.target_distance, near,
                                        rec.first_step[:, evaluate.OUTCOMES.index("raised")])
     assert contact["reached"] == 3 and contact["closes_at_object"] == 1.0
     assert contact["closes_per_episode"] == pytest.approx(2 / 3) and contact["raised_of_reached"] == pytest.approx(2 / 3)
@@ -216,8 +218,8 @@ def test_the_expert_reference_scores_what_the_evaluator_scores_and_reaches_its_o
 
     report = probe.closed_loop_probe(None, suite_name="goal", episodes_per_task=1, replan_steps=1)
     assert report["demonstrator"] == DEMONSTRATOR_VERSION and report["outcomes"]["successes"] == 10
-    assert probe.policy_name(report) == f"expert (demonstrator {DEMONSTRATOR_VERSION})"
-    assert probe.policy_name({k: v for k, v in report.items() if k != "demonstrator"}) == "expert (demonstrator 1)"
+    assert probe_tables.policy_name(report) == f"expert (demonstrator {DEMONSTRATOR_VERSION})"
+    assert probe_tables.policy_name({k: v for k, v in report.items() if k != "demonstrator"}) == "expert (demonstrator 1)"
     # per task too: the push approaches its cube with closed fingers only, a place opens first;
     # the tasks' figures pool to the report's (one episode each)
     tasks = {t["task"]: t["contact"] for t in report["per_task"]}
@@ -241,11 +243,11 @@ def test_the_demonstrations_reference_never_jumps_across_episodes(tmp_path):
     actions = LeRobotDataset(root, keys=["actions"]).numeric("actions").astype(np.float64)
     episodes = np.split(actions, [6, 15])
     jumps = np.concatenate([np.abs(np.diff(e, axis=0)) for e in episodes])  # 5 + 8 + 3 rows, none across
-    ref = probe.demonstration_reference(root)
+    ref = probe_stats.demonstration_reference(root)
     assert ref["episodes"] == 3
     assert ref["jumps"]["within"]["translation"] == pytest.approx(jumps[:, :3].mean())
     assert ref["jumps"]["within"]["gripper"] == pytest.approx(jumps[:, 6].mean())
-    switches = [probe.gripper_switches(e[None, :, 6], np.ones((1, len(e)), bool))[0] for e in episodes]
+    switches = [probe_stats.gripper_switches(e[None, :, 6], np.ones((1, len(e)), bool))[0] for e in episodes]
     assert ref["jumps"]["gripper_switches_per_episode"] == pytest.approx(np.mean(switches))
 
 
@@ -260,7 +262,7 @@ def test_the_shipped_table_is_the_shipped_reports_and_the_evaluators_episodes():
     reports = {p: json.loads(p.read_text()) for p in sorted(SHIPPED.rglob("closed_loop_*.json"))
                if p.name != "closed_loop_demos.json"}
     assert reports
-    assert (SHIPPED / "closed_loop.md").read_text() == probe.report_tables(list(reports.values())) + "\n"
+    assert (SHIPPED / "closed_loop.md").read_text() == probe_tables.report_tables(list(reports.values())) + "\n"
     # one set of episodes for every run and intervention (the curves' episodes), so rows pair up
     assert {(r["seed"], r["episodes_per_task"], r["suite"]) for r in reports.values()} == {(42, 10, "goal")}
     checked = set()
@@ -303,8 +305,8 @@ def test_a_lead_plans_the_first_chunks_and_the_probed_policy_the_rest(tiny_run, 
     assert probe.main(["--checkpoint", str(tiny_run), "--lead", str(tiny_run), "--lead-chunks", "2", "--suite", "spatial",
                        "--episodes-per-task", "1", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "closed_loop_r5_fresh_lead2_seed42.json").read_text())
-    assert report["lead"] == {"run": str(tiny_run), "policy": probe.policy_name({**report, "lead": None}), "chunks": 2}
-    assert probe.policy_name(report).endswith(f"after 2 {report['lead']['policy']} chunks")
+    assert report["lead"] == {"run": str(tiny_run), "policy": probe_tables.policy_name({**report, "lead": None}), "chunks": 2}
+    assert probe_tables.policy_name(report).endswith(f"after 2 {report['lead']['policy']} chunks")
     with pytest.raises(SystemExit):
         probe.main(["--checkpoint", str(tiny_run), "--lead", str(tiny_run), "--lead-chunks", "0", "--out", str(tmp_path)])
 
@@ -331,14 +333,14 @@ def test_held_fingers_replace_the_executed_gripper_command_and_nothing_else(tiny
     assert probe.main(["--expert", "--replan-steps", "1", "--hold-gripper", "closed", "--suite", "goal",
                        "--episodes-per-task", "1", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "closed_loop_r1_fresh_held-closed_seed42.json").read_text())
-    assert report["gripper_held"] == "closed" and probe.policy_name(report).endswith(", fingers held closed")
+    assert report["gripper_held"] == "closed" and probe_tables.policy_name(report).endswith(", fingers held closed")
     # one episode per task, in task order; a push approaches from behind and may come closer
     grasps = [i for i, t in enumerate(report["per_task"]) if not t["task"].startswith("push")]
     assert report["outcomes"]["raised"] == 0 and len(grasps) == 9
-    assert min(report["reach"]["closest_m"][i] for i in grasps) > probe.GRASP_M
+    assert min(report["reach"]["closest_m"][i] for i in grasps) > probe_stats.GRASP_M
     assert sum(report["per_task"][i]["contact"]["reached"] for i in grasps) == 0
     # a held report is never a lead's own run in the handoff table
-    assert len(probe.handoff_table([report, {**report, "lead": {"run": None, "policy": "x", "chunks": 1}}])
+    assert len(probe_tables.handoff_table([report, {**report, "lead": {"run": None, "policy": "x", "chunks": 1}}])
                .splitlines()) == 2
 
 
@@ -363,7 +365,7 @@ def test_the_handoff_table_counts_what_each_policy_moves_after_the_handoff_from_
     flow = {**_handoff_report("flow", [3, 12, -1, 40, 9, -1]), "method": "flow", "geometry": None, "num_steps": 10}
     lead = {"run": "flow", "policy": "flow-10", "chunks": 2}  # handoff at step 10
     led = _handoff_report("chunk", [3, -1, 30, -1, 9, -1], lead)  # the same episodes up to step 10
-    lines = probe.handoff_table([flow, led]).splitlines()
+    lines = probe_tables.handoff_table([flow, led]).splitlines()
     assert len(lines) == 3
     cells = lines[2].strip("| ").split(" | ")
     # moved by step 10 in both: episodes 0 and 4; of the other four, flow-10 moved 2 (12, 40), the follower 1 (30)
@@ -371,9 +373,9 @@ def test_the_handoff_table_counts_what_each_policy_moves_after_the_handoff_from_
     assert float(cells[9]) < 0
     differs = _handoff_report("chunk", [-1, -1, 30, -1, 9, -1], lead)  # episode 0 not moved by step 10: other episodes
     with pytest.raises(ValueError, match="not the same episodes"):
-        probe.handoff_table([flow, differs])
+        probe_tables.handoff_table([flow, differs])
     other_seed = {**led, "seed": 7}  # no run of the lead on these episodes: no row
-    assert len(probe.handoff_table([flow, other_seed]).splitlines()) == 2
+    assert len(probe_tables.handoff_table([flow, other_seed]).splitlines()) == 2
 
 
 def test_the_shipped_demonstrator_comparison_is_its_reports():
@@ -385,18 +387,18 @@ def test_the_shipped_demonstrator_comparison_is_its_reports():
     folder = SHIPPED.parent / "closed_loop_goal_d2"
     reports = [json.loads(p.read_text()) for p in sorted(folder.rglob("closed_loop_*.json"))]
     text = (folder / "closed_loop.md").read_text()
-    assert text == probe.report_tables(reports) + "\n"
+    assert text == probe_tables.report_tables(reports) + "\n"
     assert {(r["seed"], r["episodes_per_task"], r["suite"], r["replan_steps"], r["noise"]) for r in reports} == \
         {(42, 50, "goal", 5, "fresh"), (42, 50, "goal", 1, "fresh")}
     free = [r for r in reports if r["method"] != "expert" and not r.get("gripper_held")]
     by_name = {}
     for r in free:
-        by_name.setdefault(probe.method_name(r), []).append(r.get("demonstrator"))
+        by_name.setdefault(probe_tables.method_name(r), []).append(r.get("demonstrator"))
     # every training seed of a method on both versions' demos: as many version-2 runs as version-1 ones, >= 2
     assert by_name and all(v.count(2) == v.count(None) >= 2 and len(v) == 2 * v.count(2) for v in by_name.values())
     runs = {}  # policy name -> (its method's number of training seeds, its runs)
     for r in free:
-        runs.setdefault(probe.policy_name(r), (by_name[probe.method_name(r)].count(2), set()))[1].add(r["run"])
+        runs.setdefault(probe_tables.policy_name(r), (by_name[probe_tables.method_name(r)].count(2), set()))[1].add(r["run"])
     assert len(runs) == 2 * len(by_name) and all(len(v) == seeds for seeds, v in runs.values())  # versions never pooled
     held = [r for r in reports if r.get("gripper_held")]
     free_runs = {r["run"] for r in free}
@@ -408,6 +410,6 @@ def test_the_shipped_demonstrator_comparison_is_its_reports():
     grasps = [t for t in expert["closed"]["per_task"] if not t["task"].startswith("push")]
     assert len(grasps) == 9 and sum(t["contact"]["reached"] for t in grasps) == 0
     assert expert[None]["contact"]["reached"] > 400 and expert["open"]["contact"]["reached"] > 400
-    assert all(f"| {probe.policy_name(r)} |" in text for r in held)  # held rows apart from the free ones
+    assert all(f"| {probe_tables.policy_name(r)} |" in text for r in held)  # held rows apart from the free ones
     assert all("contact" in t for r in reports for t in r["per_task"])  # the push task can be read apart
     assert "approach closed, tasks not begun by a push" in text and "within 3.5 cm" in text
