@@ -6,8 +6,8 @@
 # longer travel as wheels. This installs them here for Python 3.12, drops what no driftjax
 # code path on the GPU machine imports (pyarrow's Flight, S3 and C++ headers and tests,
 # MuJoCo's Studio web viewer and MJX's test models, the Google Cloud clients that only
-# `gs://` paths would use, PyOpenGL for on-screen rendering) and packs the rest with xz:
-# about 55 MiB. Then, at the start of each device command:
+# `gs://` paths would use, PyOpenGL for on-screen rendering), strips the libraries' symbol
+# tables and packs the rest with xz: about 48 MiB. Then, at the start of each device command:
 #
 #   mkdir -p /tmp/site && tar xJf .whl/site.tar.xz -C /tmp/site \
 #     && export PYTHONPATH=$PWD:/tmp/site || exit
@@ -39,6 +39,12 @@ py312 -m pip install -q --disable-pip-version-check --no-index --no-deps --no-co
     [ -e "$lib" ] && rm -f "$lib"
   done
   find . -name __pycache__ -prune -exec rm -rf {} +
+  # The wheels ship their libraries with symbol tables (tensorstore's 97 MB extension is 16 MB
+  # of them); the loader needs only the dynamic symbols, which --strip-unneeded keeps. About
+  # 6.5 MiB less to carry.
+  find . -type f \( -name '*.so' -o -name '*.so.*' \) -print0 | while IFS= read -r -d '' lib; do
+    if file "$lib" | grep -q 'ELF.*not stripped'; then strip --strip-unneeded "$lib"; fi
+  done
 )
 # Fail here, not on the GPU machine, if the pruning broke an import the project needs.
 py312 - "$site" <<'PY'
