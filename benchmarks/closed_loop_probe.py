@@ -39,16 +39,19 @@ a policy's gap in its first decisions, or in what it does after them?), and ``--
 open|closed`` (every executed gripper command replaced by fully open or fully closed, the
 arm's commands left as planned: does a policy that fails to reach the object fail because
 its fingers are closed on the way in, or because its arm goes elsewhere? With ``closed`` on
-the scripted demonstrators: how close closed fingers can get at all).
+the scripted demonstrators: how close closed fingers can get at all), with ``--release-within
+METRES`` held only until the end effector first comes that close to the named object, the
+policy's own gripper commands after (does a policy that closes on the way in grasp when its
+fingers arrive open?).
 
     python benchmarks/closed_loop_probe.py --checkpoint RUN --suite goal --episodes-per-task 10 \
         --seed 42 [--replan-steps 5] [--noise fresh|persistent] [--swap-instruction] [--num-steps K] \
-        [--lead RUN2 --lead-chunks K] [--hold-gripper open|closed] --out OUT
+        [--lead RUN2 --lead-chunks K] [--hold-gripper open|closed [--release-within M]] --out OUT
 
-Writes ``OUT/closed_loop_r<R>_<noise>[_swap][_lead<K>][_held-<open|closed>]_seed<S>.json`` and prints a summary. The
-references: ``--expert --replan-steps 1`` probes the scripted demonstrators on the same
-episodes, ``--demos DATASET`` measures a dataset's demonstrations (jumps and gripper
-switches). ``--table DIR`` tabulates every probe report under DIR (seeds pooled), with, for
+Writes ``OUT/closed_loop_r<R>_<noise>[_swap][_lead<K>][_held-<open|closed>[-until<CM>cm]]_seed<S>.json``
+and prints a summary. The references: ``--expert --replan-steps 1`` probes the scripted
+demonstrators on the same episodes, ``--demos DATASET`` measures a dataset's demonstrations
+(jumps and gripper switches). ``--table DIR`` tabulates every probe report under DIR (seeds pooled), with, for
 led runs, the handoff table: each report records the control step at which every outcome
 first held, so a led run and its lead's own run on the same episodes, identical up to the
 handoff, are compared on what each moves after it. Only the C backend: the probe records
@@ -101,12 +104,14 @@ class ProbeRollout(NamedTuple):
     target_distance: np.ndarray  # (N, T) end effector to the named object when each step's command was issued, metres
     swap: list  # (t, (L, 7) |chunk - chunk with another task's instruction|) per replan, live envs only
     first_step: np.ndarray  # (N, len(OUTCOMES)) int, control steps run when each outcome first held; -1: never
+    released: np.ndarray  # (N,) int, the step from which a held gripper was the policy's again; -1: never
 
 
 def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.ndarray, flat: dict,
                   keys: np.ndarray, *, replan_steps: int, persistent_noise: bool = False,
                   swap_instruction: bool = False, lead: evaluate.RolloutPolicy | None = None,
-                  lead_chunks: int = 0, hold_gripper: str | None = None) -> ProbeRollout:
+                  lead_chunks: int = 0, hold_gripper: str | None = None,
+                  release_within: float | None = None) -> ProbeRollout:
     """Episodes (N,) on MuJoCo C as `evaluate.rollout_c`, recording what they execute.
 
     ``rpolicy`` must return whole chunks (built with ``replan_steps`` = the action horizon H);
@@ -120,9 +125,15 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
     the first ``lead_chunks`` replans of every episode take its chunk instead, from the same
     observation and noise. With ``hold_gripper`` ("open" or "closed") every executed gripper
     command is replaced by `HELD_GRIPPER`'s (recorded as executed); the arm's are the planner's.
+    With ``release_within`` (metres) too, an episode's fingers are held only until its end
+    effector is first within that distance of the named object when a command is issued; from
+    that step on the planner's gripper commands are executed (can a policy that closes too
+    early grasp when its fingers arrive open?).
     """
     if hold_gripper is not None and hold_gripper not in HELD_GRIPPER:
         raise ValueError(f"hold_gripper must be None or one of {tuple(HELD_GRIPPER)}, got {hold_gripper!r}")
+    if release_within is not None and (hold_gripper is None or not release_within > 0):
+        raise ValueError(f"release_within needs hold_gripper and a distance > 0 (metres), got {release_within!r}")
     horizon = 1 if rpolicy is None else rpolicy.replan_steps
     if not 1 <= replan_steps <= horizon:
         raise ValueError(f"replan_steps={replan_steps} must be within 1..{horizon} (the action horizon)")
@@ -152,6 +163,7 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
     target_distance = np.zeros((n, steps))
     priv = sim.privileged()
     first_step = np.full((n, len(evaluate.OUTCOMES)), -1)
+    released = np.full(n, -1)
     for t in range(steps):
         live[:, t] = (t < budgets) & ~reached[:, 0]
         target_distance[:, t] = np.linalg.norm(priv["pos"][np.arange(n), target] - priv["eef"], axis=-1)
@@ -173,8 +185,10 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
                 disagreement.append(overlap[live[:, t]])
             chunk = new
         actions[:, t] = chunk[:, t % replan_steps]
+        if release_within is not None:
+            released = np.where((released < 0) & live[:, t] & (target_distance[:, t] <= release_within), t, released)
         if hold_gripper is not None:
-            actions[:, t, 6] = HELD_GRIPPER[hold_gripper]
+            actions[released < 0, t, 6] = HELD_GRIPPER[hold_gripper]
         sim.step(actions[:, t])
         priv = sim.privileged()
         dist = np.linalg.norm(priv["pos"] - priv["eef"][:, None], axis=-1)  # (N, E)
@@ -188,19 +202,22 @@ def probe_rollout(suite, rpolicy: evaluate.RolloutPolicy | None, task_ids: np.nd
             break
     rows = np.concatenate(disagreement) if disagreement else np.zeros((0, 7), np.float32)
     return ProbeRollout(dict(zip(evaluate.OUTCOMES, reached.T)), actions, live, rows, min_target, min_other,
-                        target_distance, swap, first_step)
-
+                        target_distance, swap, first_step, released)
 
 
 def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: int = 10, seed: int = 42,
                       replan_steps: int = 5, noise: str = "fresh", num_steps: int | None = None,
                       noise_scale: float = 1.0, use_ema: bool = True, swap_instruction: bool = False,
-                      lead_dir=None, lead_chunks: int = 1, hold_gripper: str | None = None) -> dict:
+                      lead_dir=None, lead_chunks: int = 1, hold_gripper: str | None = None,
+                      release_within: float | None = None) -> dict:
     """Rolls ``run_dir``'s policy out on one suite and returns the probe's report (see module
     doc); ``run_dir`` None: the scripted demonstrators (``replan_steps`` must be 1). With
     ``lead_dir`` the first ``lead_chunks`` chunks of every episode come from that checkpoint
     (its own sampling steps, noise scale 1). With ``hold_gripper`` ("open" or "closed") the
-    fingers are held so throughout (`probe_rollout`); the report records it as "gripper_held"."""
+    fingers are held so throughout (`probe_rollout`), or with ``release_within`` (metres) until
+    the end effector first comes that close to the named object; the report records them as
+    "gripper_held" and "gripper_release" (the distance, and the step of each episode's
+    release, -1 never)."""
     if noise not in NOISE_MODES:
         raise ValueError(f"noise must be one of {NOISE_MODES}, got {noise!r}")
     if run_dir is None:
@@ -230,7 +247,7 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
     rec = probe_rollout(suite, rpolicy, task_ids, flat, keys, replan_steps=replan_steps,
                         persistent_noise=noise == "persistent", swap_instruction=swap_instruction,
                         lead=lead_rpolicy, lead_chunks=lead_chunks if lead_rpolicy is not None else 0,
-                        hold_gripper=hold_gripper)
+                        hold_gripper=hold_gripper, release_within=release_within)
     seconds = time.perf_counter() - start
     summary = evaluate.summarize(suite, task_ids, rec.outcomes, seconds)
     # (grip, live, distance, min_target, first raised), one row per episode: pooled, and per task
@@ -249,6 +266,8 @@ def closed_loop_probe(run_dir, *, suite_name: str = "goal", episodes_per_task: i
         **({"lead": {"run": str(lead_dir), "policy": policy_name(_identity(lead_policy)), "chunks": lead_chunks}}
            if lead_policy is not None else {}),
         **({"gripper_held": hold_gripper} if hold_gripper is not None else {}),
+        **({"gripper_release": {"within_m": release_within, "step": rec.released.tolist()}}
+           if release_within is not None else {}),
         "outcomes": {"successes": summary["successes"], **{k: summary[k] for k in evaluate.COUNTS}},
         "per_task": [{**{k: t[k] for k in ("task", "successes", *evaluate.COUNTS)},
                       "contact": contact_statistics(*(x[task_ids == i] for x in contact_inputs))}
@@ -323,6 +342,9 @@ def main(argv=None) -> int:
     ap.add_argument("--lead", metavar="RUN",
                     help="another checkpoint that plans the first --lead-chunks chunks of every episode")
     ap.add_argument("--lead-chunks", type=int, default=1)
+    ap.add_argument("--release-within", type=float, metavar="METRES",
+                    help="with --hold-gripper: hold only until the end effector first comes this close to the "
+                         "named object, then execute the policy's gripper commands")
     ap.add_argument("--hold-gripper", choices=tuple(HELD_GRIPPER),
                     help="replace every executed gripper command by fully open or closed (the arm's stay the plan's)")
     ap.add_argument("--no-ema", action="store_true")
@@ -361,6 +383,8 @@ def main(argv=None) -> int:
         ap.error(f"--replan-steps must be >= 1, got {args.replan_steps}")
     if not args.noise_scale >= 0:
         ap.error(f"--noise-scale must be >= 0, got {args.noise_scale}")
+    if args.release_within is not None and not (args.hold_gripper and args.release_within > 0):
+        ap.error(f"--release-within needs --hold-gripper and a distance > 0 (metres), got {args.release_within}")
     out = output_dir(args.out, "closed_loop_*.json")
     enable_compilation_cache()
     report = closed_loop_probe(None if args.expert else args.checkpoint, suite_name=args.suite,
@@ -368,10 +392,12 @@ def main(argv=None) -> int:
                                replan_steps=args.replan_steps, noise=args.noise, num_steps=args.num_steps,
                                noise_scale=args.noise_scale, use_ema=not args.no_ema,
                                swap_instruction=args.swap_instruction, lead_dir=args.lead,
-                               lead_chunks=args.lead_chunks, hold_gripper=args.hold_gripper)
+                               lead_chunks=args.lead_chunks, hold_gripper=args.hold_gripper,
+                               release_within=args.release_within)
     swap = "_swap" if args.swap_instruction else ""
     lead = f"_lead{args.lead_chunks}" if args.lead else ""
     held = f"_held-{args.hold_gripper}" if args.hold_gripper else ""
+    held += f"-until{100 * args.release_within:g}cm" if args.release_within else ""
     path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}{lead}{held}_seed{args.seed}.json"
     path.write_text(report_json(report))
     o, j = report["outcomes"], report["jumps"]

@@ -29,8 +29,11 @@ def policy_name(report: dict) -> str:
     demonstrator 2" for a policy that learned from demos of a version after 1 (every result
     before session 31 learned from version 1's, and their rows stay as they were named);
     "drift-pdtd after 1 flow-10 chunk" for a report whose first chunks came from a lead;
-    ", fingers held open" (or closed) for one whose gripper was held (`--hold-gripper`)."""
+    ", fingers held open" (or closed) for one whose gripper was held (`--hold-gripper`), "...
+    until within 3 cm" where it was released that close to the named object."""
     held = f", fingers held {report['gripper_held']}" if report.get("gripper_held") else ""
+    if report.get("gripper_release"):
+        held += f" until within {100 * report['gripper_release']['within_m']:g} cm"
     if report["method"] == "expert":
         # reports from before the version was recorded (session 30) are all version 1's
         return f"expert (demonstrator {report.get('demonstrator', 1)}){held}"

@@ -344,6 +344,39 @@ def test_held_fingers_replace_the_executed_gripper_command_and_nothing_else(tiny
                .splitlines()) == 2
 
 
+def test_a_released_hold_gives_the_fingers_back_at_the_named_object(tiny_run, tmp_path):
+    """`--release-within`: fingers held until the end effector first comes that close to the
+    named object, the planner's commands from then on. A release from any distance is the
+    free run, one that never comes is the held run; the demonstrator held closed until 3.5 cm
+    opens there and grasps as it does on its own (held closed throughout it grasps nothing)."""
+    from driftjax.envs import make_suite
+    from driftjax.runtime import load_policy
+
+    policy = load_policy(tiny_run)
+    suite = make_suite("spatial", image_size=policy.model_config.image_size)
+    task_ids, flat, keys = _episodes(suite, 5, [0, 1])
+    own = evaluate.vla_policy(policy, suite, replan_steps=policy.model_config.action_horizon)
+    run = lambda **kw: probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5, **kw)  # noqa: E731
+    free, held = run(), run(hold_gripper="open")
+    at_once, never = run(hold_gripper="open", release_within=100.0), run(hold_gripper="open", release_within=1e-9)
+    np.testing.assert_array_equal(at_once.actions, free.actions)
+    np.testing.assert_array_equal(never.actions, held.actions)
+    assert at_once.released.tolist() == [0, 0] and never.released.tolist() == [-1, -1]
+    with pytest.raises(ValueError, match="release_within"):
+        run(release_within=0.03)  # nothing held
+
+    assert probe.main(["--expert", "--replan-steps", "1", "--hold-gripper", "closed", "--release-within", "0.035",
+                       "--suite", "goal", "--episodes-per-task", "1", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "closed_loop_r1_fresh_held-closed-until3.5cm_seed42.json").read_text())
+    assert probe_tables.policy_name(report).endswith(", fingers held closed until within 3.5 cm")
+    grasps = [i for i, t in enumerate(report["per_task"]) if not t["task"].startswith("push")]
+    assert all(report["per_task"][i]["raised"] == 1 for i in grasps) and report["outcomes"]["successes"] == 10
+    steps, closest = np.asarray(report["gripper_release"]["step"]), np.asarray(report["reach"]["closest_m"])
+    assert np.all(steps[grasps] > 0) and np.all(closest[grasps] < probe_stats.GRASP_M)
+    with pytest.raises(SystemExit):
+        probe.main(["--expert", "--replan-steps", "1", "--release-within", "0.03", "--out", str(tmp_path)])
+
+
 def test_a_report_is_written_with_its_number_lists_on_one_line():
     report = {"reach": {"closest_m": [0.031, 1e-05, -2.5, 7]}, "first_step": {"moved": [-1, 12, 3]},
               "per_task": [{"task": "a", "contact": {"approach_command": None}}], "name": "x"}
