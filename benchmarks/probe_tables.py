@@ -220,12 +220,38 @@ def contact_table(reports: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def release_table(reports: list[dict]) -> str:
+    """Markdown, one row per (policy, R, noise) of the reports whose held fingers were given
+    back near the named object (`--release-within`): the episodes released (the end effector
+    came that close), of those the ones that raised the named object and the successes,
+    summed over the reports (seeds). Held open until the release, a policy that closes on the
+    way in arrives with its fingers open: what it does then is its grasp."""
+    rows: dict[tuple, list[dict]] = {}
+    for r in reports:
+        if r.get("gripper_release") and "instruction_swap" not in r:
+            rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
+    head = ["policy", "suite", "R", "noise", "runs", "released", "raised of released", "successes of released"]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for (name, r, noise, suite), group in sorted(rows.items(), key=_row_order):
+        released = [np.asarray(g["gripper_release"]["step"]) >= 0 for g in group]
+        count = sum(int(x.sum()) for x in released)
+        raised = sum(int((x & (np.asarray(g["first_step"]["raised"]) > 0)).sum()) for x, g in zip(released, group))
+        success = sum(int((x & (np.asarray(g["first_step"]["success"]) > 0)).sum()) for x, g in zip(released, group))
+        share = lambda k: f"{k} ({k / count:.2f})" if count else "—"  # noqa: E731
+        lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {count} of {sum(g['episodes'] for g in group)} "
+                     f"| {share(raised)} | {share(success)} |")
+    return "\n".join(lines)
+
+
 def report_tables(reports: list[dict]) -> str:
     """What ``--table`` writes: `table`, then `contact_table` if any report has the contact
-    figures, `swap_table` if any has the swap and `handoff_table` if any has a lead."""
+    figures, `release_table` if any had its fingers released near the object, `swap_table`
+    if any has the swap and `handoff_table` if any has a lead."""
     text = table(reports)
     if any("contact" in r for r in reports):
         text += "\n\nAt the named object:\n\n" + contact_table(reports)
+    if any(r.get("gripper_release") for r in reports):
+        text += "\n\nFingers held until near the named object, then the policy's:\n\n" + release_table(reports)
     if any("instruction_swap" in r for r in reports):
         text += "\n\nInstruction swap in closed loop:\n\n" + swap_table(reports)
     if any(r.get("lead") for r in reports):

@@ -377,6 +377,23 @@ def test_a_released_hold_gives_the_fingers_back_at_the_named_object(tiny_run, tm
         probe.main(["--expert", "--replan-steps", "1", "--release-within", "0.03", "--out", str(tmp_path)])
 
 
+def test_the_release_table_counts_what_the_released_episodes_raised():
+    def report(step, raised, success):
+        return {"method": "flow", "geometry": None, "num_steps": 10, "demonstrator": 2, "suite": "goal",
+                "replan_steps": 5, "noise": "fresh", "episodes": len(step), "gripper_held": "open",
+                "gripper_release": {"within_m": 0.03, "step": step},
+                "first_step": {"raised": raised, "success": success}}
+
+    # released: episodes 0, 2 of the first report and 1 of the second; episode 1 of the first
+    # raised without a release and does not count
+    lines = probe_tables.release_table([report([5, -1, 0], [9, 3, -1], [20, -1, -1]),
+                                        report([-1, 7], [-1, 12], [-1, -1])]).splitlines()
+    assert lines[2] == ("| flow-10, demos of demonstrator 2, fingers held open until within 3 cm | goal | 5 | fresh | 2 "
+                        "| 3 of 5 | 2 (0.67) | 1 (0.33) |")
+    assert len(lines) == 3 and probe_tables.release_table([{**report([0], [1], [1]), "gripper_release": None}]) \
+        .count("\n") == 1  # a report held throughout has no row
+
+
 def test_a_report_is_written_with_its_number_lists_on_one_line():
     report = {"reach": {"closest_m": [0.031, 1e-05, -2.5, 7]}, "first_step": {"moved": [-1, 12, 3]},
               "per_task": [{"task": "a", "contact": {"approach_command": None}}], "name": "x"}
@@ -416,7 +433,9 @@ def test_the_shipped_demonstrator_comparison_is_its_reports():
     trained) on version-1 and on version-2 demos (same recipe), probed on the same 500
     episodes, and again with its fingers held open (the demonstrator: held closed and open);
     closed_loop.md is what --table makes of them (seeds pooled), each version and each hold
-    keeps its own row, and every held run has its free twin (the same checkpoint)."""
+    keeps its own row, and every held run has its free twin (the same checkpoint). Seed 42's
+    version-2 flow-10 and PDTD runs are probed again with their fingers held open until they
+    come within 3 and 1.5 cm of the named cube (the demonstrator: held closed until 3.5 cm)."""
     folder = SHIPPED.parent / "closed_loop_goal_d2"
     reports = [json.loads(p.read_text()) for p in sorted(folder.rglob("closed_loop_*.json"))]
     text = (folder / "closed_loop.md").read_text()
@@ -437,12 +456,17 @@ def test_the_shipped_demonstrator_comparison_is_its_reports():
     free_runs = {r["run"] for r in free}
     assert {r["gripper_held"] for r in held if r["method"] != "expert"} == {"open"}
     assert all(r["run"] in free_runs for r in held if r["method"] != "expert")  # each beside its free twin
-    expert = {r.get("gripper_held"): r for r in reports if r["method"] == "expert"}
-    assert set(expert) == {None, "open", "closed"}
+    expert = {(r.get("gripper_held"), (r.get("gripper_release") or {}).get("within_m")): r
+              for r in reports if r["method"] == "expert"}
+    assert set(expert) == {(None, None), ("open", None), ("closed", None), ("closed", 0.035)}
     # closed fingertips rest on a cube: none of the tasks that grasp first gets within GRASP_M (a push may)
-    grasps = [t for t in expert["closed"]["per_task"] if not t["task"].startswith("push")]
+    grasps = [t for t in expert["closed", None]["per_task"] if not t["task"].startswith("push")]
     assert len(grasps) == 9 and sum(t["contact"]["reached"] for t in grasps) == 0
-    assert expert[None]["contact"]["reached"] > 400 and expert["open"]["contact"]["reached"] > 400
+    assert all(expert[k]["contact"]["reached"] > 400 for k in ((None, None), ("open", None), ("closed", 0.035)))
+    # ... and given its fingers back at 3.5 cm it opens there and grasps as it does on its own
+    assert expert["closed", 0.035]["outcomes"]["raised"] == expert[None, None]["outcomes"]["raised"] == 450
+    released = [r for r in held if r.get("gripper_release") and r["method"] != "expert"]
+    assert released and all(r["gripper_held"] == "open" for r in released)
     assert all(f"| {probe_tables.policy_name(r)} |" in text for r in held)  # held rows apart from the free ones
     assert all("contact" in t for r in reports for t in r["per_task"])  # the push task can be read apart
     assert "approach closed, tasks not begun by a push" in text and "within 3.5 cm" in text
