@@ -433,9 +433,7 @@ def test_the_shipped_demonstrator_comparison_is_its_reports():
     trained) on version-1 and on version-2 demos (same recipe), probed on the same 500
     episodes, and again with its fingers held open (the demonstrator: held closed and open);
     closed_loop.md is what --table makes of them (seeds pooled), each version and each hold
-    keeps its own row, and every held run has its free twin (the same checkpoint). Seed 42's
-    version-2 flow-10 and PDTD runs are probed again with their fingers held open until they
-    come within 3 and 1.5 cm of the named cube (the demonstrator: held closed until 3.5 cm)."""
+    keeps its own row, and every held run has its free twin (the same checkpoint)."""
     folder = SHIPPED.parent / "closed_loop_goal_d2"
     reports = [json.loads(p.read_text()) for p in sorted(folder.rglob("closed_loop_*.json"))]
     text = (folder / "closed_loop.md").read_text()
@@ -456,17 +454,44 @@ def test_the_shipped_demonstrator_comparison_is_its_reports():
     free_runs = {r["run"] for r in free}
     assert {r["gripper_held"] for r in held if r["method"] != "expert"} == {"open"}
     assert all(r["run"] in free_runs for r in held if r["method"] != "expert")  # each beside its free twin
-    expert = {(r.get("gripper_held"), (r.get("gripper_release") or {}).get("within_m")): r
-              for r in reports if r["method"] == "expert"}
-    assert set(expert) == {(None, None), ("open", None), ("closed", None), ("closed", 0.035)}
+    expert = {r.get("gripper_held"): r for r in reports if r["method"] == "expert"}
+    assert set(expert) == {None, "open", "closed"}
     # closed fingertips rest on a cube: none of the tasks that grasp first gets within GRASP_M (a push may)
-    grasps = [t for t in expert["closed", None]["per_task"] if not t["task"].startswith("push")]
+    grasps = [t for t in expert["closed"]["per_task"] if not t["task"].startswith("push")]
     assert len(grasps) == 9 and sum(t["contact"]["reached"] for t in grasps) == 0
-    assert all(expert[k]["contact"]["reached"] > 400 for k in ((None, None), ("open", None), ("closed", 0.035)))
-    # ... and given its fingers back at 3.5 cm it opens there and grasps as it does on its own
-    assert expert["closed", 0.035]["outcomes"]["raised"] == expert[None, None]["outcomes"]["raised"] == 450
-    released = [r for r in held if r.get("gripper_release") and r["method"] != "expert"]
-    assert released and all(r["gripper_held"] == "open" for r in released)
+    assert expert[None]["contact"]["reached"] > 400 and expert["open"]["contact"]["reached"] > 400
     assert all(f"| {probe_tables.policy_name(r)} |" in text for r in held)  # held rows apart from the free ones
     assert all("contact" in t for r in reports for t in r["per_task"])  # the push task can be read apart
     assert "approach closed, tasks not begun by a push" in text and "within 3.5 cm" in text
+
+
+def test_the_shipped_release_probe_is_its_reports():
+    """docs/results/closed_loop_goal_release: goal policies of training seed 42 on version-2
+    demos, retrained in session 34, probed free and with their fingers held open until they
+    come within 3 and within 1.5 cm of the named cube, on the same 500 episodes; the
+    demonstrator held closed until 3.5 cm. closed_loop.md is what --table makes of them."""
+    folder = SHIPPED.parent / "closed_loop_goal_release"
+    reports = [json.loads(p.read_text()) for p in sorted(folder.rglob("closed_loop_*.json"))]
+    assert (folder / "closed_loop.md").read_text() == probe_tables.report_tables(reports) + "\n"
+    assert {(r["seed"], r["episodes_per_task"], r["suite"], r["noise"], r["demonstrator"]) for r in reports} == \
+        {(42, 50, "goal", "fresh", 2)}
+    runs = {}
+    for r in reports:
+        if r["method"] != "expert":
+            release = r.get("gripper_release")
+            assert r.get("gripper_held") == ("open" if release else None)
+            runs.setdefault(r["run"], {})[release and release["within_m"]] = r
+    assert {"flow-10", "drift-pdtd"} <= {probe_tables.method_name(next(iter(v.values()))) for v in runs.values()}
+    for by_release in runs.values():
+        assert set(by_release) == {None, 0.03, 0.015}
+        near, nearer = by_release[0.03], by_release[0.015]
+        # both runs are held open until the first 3 cm: the same arrivals, and every
+        # episode released at 1.5 cm passed 3 cm first (released there in the other run)
+        assert near["reach"]["within"]["0.03"] == nearer["reach"]["within"]["0.03"]
+        at3, at15 = np.asarray(near["gripper_release"]["step"]), np.asarray(nearer["gripper_release"]["step"])
+        assert np.all(at3[at15 >= 0] >= 0) and np.all(at3[at15 >= 0] <= at15[at15 >= 0])
+    expert = [r for r in reports if r["method"] == "expert"]
+    assert len(expert) == 1 and expert[0]["gripper_held"] == "closed"
+    assert expert[0]["gripper_release"]["within_m"] == 0.035
+    assert expert[0]["outcomes"]["raised"] == 450 and expert[0]["outcomes"]["successes"] >= 495
+
