@@ -238,7 +238,8 @@ def release_table(reports: list[dict]) -> str:
         raised = sum(int((x & (np.asarray(g["first_step"]["raised"]) > 0)).sum()) for x, g in zip(released, group))
         success = sum(int((x & (np.asarray(g["first_step"]["success"]) > 0)).sum()) for x, g in zip(released, group))
         share = lambda k: f"{k} ({k / count:.2f})" if count else "—"  # noqa: E731
-        lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {count} of {sum(g['episodes'] for g in group)} "
+        episodes = sum(g["episodes"] for g in group)
+        lines.append(f"| {name} | {suite} | {r} | {noise} | {len(group)} | {count} of {episodes} "
                      f"| {share(raised)} | {share(success)} |")
     return "\n".join(lines)
 
