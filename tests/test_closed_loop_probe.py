@@ -466,8 +466,8 @@ def test_the_shipped_demonstrator_comparison_is_its_reports():
 
 
 def test_the_shipped_release_probe_is_its_reports():
-    """docs/results/closed_loop_goal_release: goal policies of training seed 42 on version-2
-    demos, retrained in session 34, probed free and with their fingers held open until they
+    """docs/results/closed_loop_goal_release: the four goal policies of training seed 42 on
+    version-2 demos, retrained in session 34, probed free and with their fingers held open until they
     come within 3 and within 1.5 cm of the named cube, on the same 500 episodes; the
     demonstrator held closed until 3.5 cm. closed_loop.md is what --table makes of them."""
     folder = SHIPPED.parent / "closed_loop_goal_release"
@@ -481,7 +481,8 @@ def test_the_shipped_release_probe_is_its_reports():
             release = r.get("gripper_release")
             assert r.get("gripper_held") == ("open" if release else None)
             runs.setdefault(r["run"], {})[release and release["within_m"]] = r
-    assert {"flow-10", "drift-pdtd"} <= {probe_tables.method_name(next(iter(v.values()))) for v in runs.values()}
+    assert {probe_tables.method_name(next(iter(v.values()))) for v in runs.values()} == \
+        {"flow-10", "drift-pdtd", "drift-chunk", "drift-step"}
     for by_release in runs.values():
         assert set(by_release) == {None, 0.03, 0.015}
         near, nearer = by_release[0.03], by_release[0.015]
