@@ -41,7 +41,7 @@ py312 -m pip install -q --disable-pip-version-check --no-index --no-deps --no-co
   find . -name __pycache__ -prune -exec rm -rf {} +
   # The wheels ship their libraries with symbol tables (tensorstore's 97 MB extension is 16 MB
   # of them); the loader needs only the dynamic symbols, which --strip-unneeded keeps. About
-  # 6.5 MiB less to carry.
+  # 6.5 MiB less to carry (needs `file` and binutils' `strip` on this machine).
   find . -type f \( -name '*.so' -o -name '*.so.*' \) -print0 | while IFS= read -r -d '' lib; do
     if file "$lib" | grep -q 'ELF.*not stripped'; then strip --strip-unneeded "$lib"; fi
   done
