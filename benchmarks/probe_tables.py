@@ -63,23 +63,33 @@ def _row_order(item):
             r, noise, suite)
 
 
+def _policy_rows(reports: list[dict], keep) -> list[tuple[tuple, list[dict]]]:
+    """The reports that ``keep`` accepts, grouped by (policy name, R, noise, suite) in
+    `_row_order`: a table's rows, each pooling its policy's reports (seeds)."""
+    rows: dict[tuple, list[dict]] = {}
+    for r in reports:
+        if keep(r):
+            rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
+    return sorted(rows.items(), key=_row_order)
+
+
+def _head(columns: list[str]) -> list[str]:
+    """A Markdown table's header row and its rule."""
+    return ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
+
+
 def table(reports: list[dict]) -> str:
     """Markdown, one row per (policy, R, noise): outcomes summed over the reports (seeds),
     the probe's figures (translation channels; the gripper's switches; reach, where measured)
     as mean ± sample std over them. A scripted expert acts every step: all its jumps are
     boundaries'. Reports with the instruction swap are `swap_table`'s (their episodes are
     the same as without it)."""
-    rows: dict[tuple, list[dict]] = {}
-    for r in reports:
-        if "instruction_swap" in r:
-            continue
-        rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
     head = ["policy", "suite", "R", "noise", "runs", "success / moved / raised / other raised",
             "jump within chunks (transl.)", "jump at boundaries (transl.)", "replan disagreement (transl.)",
             "gripper switches / episode", "reached ≤ 3 cm", "closer to another object"]
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    lines = _head(head)
 
-    for (name, r, noise, suite), group in sorted(rows.items(), key=_row_order):
+    for (name, r, noise, suite), group in _policy_rows(reports, lambda report: "instruction_swap" not in report):
         counts = [sum(g["outcomes"][k] for g in group) for k in ("successes", *evaluate.COUNTS[:3])]
         episodes = sum(g["episodes"] for g in group)
         cells = [
@@ -105,7 +115,7 @@ def swap_table(reports: list[dict]) -> str:
             rows.setdefault((policy_name(r), r["suite"], r["replan_steps"], r["noise"]), []).append(r)
     bins = SWAP_BIN_LABELS
     head = ["policy", "suite", "R", "noise", "runs", *(f"steps {b}" for b in bins), *(f"{b} / first" for b in bins[1:])]
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    lines = _head(head)
     for (name, suite, r, noise), group in sorted(rows.items()):
         value = lambda g, b: g["instruction_swap"][b]["translation"]  # noqa: E731
         cells = [_mean_std(value(g, b) for g in group) for b in bins]
@@ -142,7 +152,7 @@ def handoff_table(reports: list[dict]) -> str:
                                          int((led > handoff).sum())))
     head = ["follower", "lead", "lead chunks", "handoff step", "pairs", "moved by the handoff", "not yet moved",
             "moved after it: lead on its own", "moved after it: follower", "z"]
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    lines = _head(head)
     for (follower, lead, k, r, noise), group in sorted(rows.items()):
         early, left, own_after, led_after = (sum(g[i] for g in group) for i in range(4))
         undefined = own_after + led_after in (0, 2 * left)  # both rates 0 or both 1: no z
@@ -192,20 +202,17 @@ def contact_table(reports: list[dict]) -> str:
     from further than GRASP_M; where the report has per-episode closest approaches), summed
     over the reports (seeds); the rest as mean ± sample std over them, with, where reports
     carry contact per task, `approach_closed_without_pushes`."""
-    rows: dict[tuple, list[dict]] = {}
-    for r in reports:
-        if "contact" in r and "instruction_swap" not in r:
-            rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
+    rows = _policy_rows(reports, lambda report: "contact" in report and "instruction_swap" not in report)
     head = ["policy", "suite", "R", "noise", "runs", f"reached ≤ {GRASP_M * 100:g} cm",
             f"within {REST_M * 100:g} cm (closed fingertips on it)", "raised of reached",
             "moved, not reached", "closes / episode", f"closes within {GRASP_M * 100:g} cm", f"approach steps (≤ {APPROACH_M * 100:g} cm, "
             "before the raise) / episode", "approach command open / between / closed"]
     # reports probed since session 32 carry contact per task: then the approach without pushes too
-    per_task = any(approach_closed_without_pushes(g) is not None for group in rows.values() for g in group)
+    per_task = any(approach_closed_without_pushes(g) is not None for _, group in rows for g in group)
     head += ["approach closed, tasks not begun by a push"] if per_task else []
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    lines = _head(head)
 
-    for (name, r, noise, suite), group in sorted(rows.items(), key=_row_order):
+    for (name, r, noise, suite), group in rows:
         c = [g["contact"] for g in group]
         command = " / ".join(_mean_std(x["approach_command"][k] if x["approach_command"] else None for x in c)
                              for k in ("open", "between", "closed"))
@@ -226,13 +233,9 @@ def release_table(reports: list[dict]) -> str:
     came that close), of those the ones that raised the named object and the successes,
     summed over the reports (seeds). Held open until the release, a policy that closes on the
     way in arrives with its fingers open: what it does then is its grasp."""
-    rows: dict[tuple, list[dict]] = {}
-    for r in reports:
-        if r.get("gripper_release") and "instruction_swap" not in r:
-            rows.setdefault((policy_name(r), r["replan_steps"], r["noise"], r["suite"]), []).append(r)
-    head = ["policy", "suite", "R", "noise", "runs", "released", "raised of released", "successes of released"]
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-    for (name, r, noise, suite), group in sorted(rows.items(), key=_row_order):
+    lines = _head(["policy", "suite", "R", "noise", "runs", "released", "raised of released", "successes of released"])
+    for (name, r, noise, suite), group in _policy_rows(
+            reports, lambda report: report.get("gripper_release") and "instruction_swap" not in report):
         released = [np.asarray(g["gripper_release"]["step"]) >= 0 for g in group]
         count = sum(int(x.sum()) for x in released)
         raised = sum(int((x & (np.asarray(g["first_step"]["raised"]) > 0)).sum()) for x, g in zip(released, group))

@@ -311,11 +311,10 @@ def test_a_lead_plans_the_first_chunks_and_the_probed_policy_the_rest(tiny_run, 
         probe.main(["--checkpoint", str(tiny_run), "--lead", str(tiny_run), "--lead-chunks", "0", "--out", str(tmp_path)])
 
 
-def test_held_fingers_replace_the_executed_gripper_command_and_nothing_else(tiny_run, tmp_path):
-    """`--hold-gripper`: the executed gripper channel is the held command at every step while
-    the arm's commands are still the policy's (its first chunk, planned before the fingers
-    differ, is the same); the demonstrator with closed fingers cannot bring the end effector
-    within GRASP_M of a cube (the fingertips rest on it), so it grasps nothing."""
+@pytest.fixture(scope="module")
+def finger_rollouts(tiny_run):
+    """The tiny policy on two spatial episodes: ``run(**probe_rollout kwargs)`` and its free
+    and fingers-held-open rollouts, shared by the tests of the finger interventions."""
     from driftjax.envs import make_suite
     from driftjax.runtime import load_policy
 
@@ -323,12 +322,24 @@ def test_held_fingers_replace_the_executed_gripper_command_and_nothing_else(tiny
     suite = make_suite("spatial", image_size=policy.model_config.image_size)
     task_ids, flat, keys = _episodes(suite, 5, [0, 1])
     own = evaluate.vla_policy(policy, suite, replan_steps=policy.model_config.action_horizon)
-    free = probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5).actions
-    held = probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5, hold_gripper="open").actions
+
+    def run(**kw):
+        return probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5, **kw)
+
+    return run, run(), run(hold_gripper="open")
+
+
+def test_held_fingers_replace_the_executed_gripper_command_and_nothing_else(finger_rollouts, tmp_path):
+    """`--hold-gripper`: the executed gripper channel is the held command at every step while
+    the arm's commands are still the policy's (its first chunk, planned before the fingers
+    differ, is the same); the demonstrator with closed fingers cannot bring the end effector
+    within GRASP_M of a cube (the fingertips rest on it), so it grasps nothing."""
+    run, free, held = finger_rollouts
+    free, held = free.actions, held.actions
     assert np.all(held[..., 6] == -1.0) and not np.all(free[..., 6] == -1.0)
     np.testing.assert_array_equal(held[:, :5, :6], free[:, :5, :6])
     with pytest.raises(ValueError, match="hold_gripper"):
-        probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5, hold_gripper="shut")
+        run(hold_gripper="shut")
 
     assert probe.main(["--expert", "--replan-steps", "1", "--hold-gripper", "closed", "--suite", "goal",
                        "--episodes-per-task", "1", "--out", str(tmp_path)]) == 0
@@ -344,20 +355,12 @@ def test_held_fingers_replace_the_executed_gripper_command_and_nothing_else(tiny
                .splitlines()) == 2
 
 
-def test_a_released_hold_gives_the_fingers_back_at_the_named_object(tiny_run, tmp_path):
+def test_a_released_hold_gives_the_fingers_back_at_the_named_object(finger_rollouts, tmp_path):
     """`--release-within`: fingers held until the end effector first comes that close to the
     named object, the planner's commands from then on. A release from any distance is the
     free run, one that never comes is the held run; the demonstrator held closed until 3.5 cm
     opens there and grasps as it does on its own (held closed throughout it grasps nothing)."""
-    from driftjax.envs import make_suite
-    from driftjax.runtime import load_policy
-
-    policy = load_policy(tiny_run)
-    suite = make_suite("spatial", image_size=policy.model_config.image_size)
-    task_ids, flat, keys = _episodes(suite, 5, [0, 1])
-    own = evaluate.vla_policy(policy, suite, replan_steps=policy.model_config.action_horizon)
-    run = lambda **kw: probe.probe_rollout(suite, own, task_ids, flat, keys, replan_steps=5, **kw)  # noqa: E731
-    free, held = run(), run(hold_gripper="open")
+    run, free, held = finger_rollouts
     at_once, never = run(hold_gripper="open", release_within=100.0), run(hold_gripper="open", release_within=1e-9)
     np.testing.assert_array_equal(at_once.actions, free.actions)
     np.testing.assert_array_equal(never.actions, held.actions)
