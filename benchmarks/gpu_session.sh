@@ -11,27 +11,33 @@
 #   * the GPU tests (tests marked `gpu`), beside the demo dataset's generation;
 #   * `paper_table.py run` for $CELLS x $SEEDS at $BUDGET, $JOBS at a time, no deadline,
 #     appending to $LOG/paper_grid.jsonl (copy it into docs/results/paper_grid.jsonl);
-#   * with CURVE=1, flow's learning curves (at each of $CURVE_K Euler steps) on its checkpoints kept
-#     every 2000 steps, and the chunk diagnostics of its final checkpoint, started as soon as
-#     flow is trained, beside the other cells' evaluations (every cell of the session keeps
-#     those checkpoints then: ~0.9 GB each at `small`; none of them comes back, their
-#     figures do). Before the curves, with NOISE0=1 (the default), flow's final checkpoint is
-#     also evaluated deterministically (`--noise-scale 0`, at 10, 5 and 1 steps) on the
-#     cell's episodes: on the CPU that lifted flow-10 far above its sampled score
-#     (docs/results.md, "Sampling temperature and steps").
-# Settings (environment): BUDGET (gpu-8k), SEEDS (42), CELLS (flow,random), JOBS (2),
-# CURVE (1), CURVE_K (the curves' Euler step counts, "10 1"; empty: no curves, only the
-# diagnostics, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
+#   * when $CELLS has flow, as soon as flow is trained and beside the other cells'
+#     evaluations: with NOISE0=1 (the default) flow's final checkpoint evaluated
+#     deterministically (`--noise-scale 0`, at 10, 5 and 1 steps) on the cell's episodes,
+#     which on the CPU and in the session-35 GPU pilot lifted flow-10 far above its sampled
+#     score (docs/results.md, "Sampling temperature and steps"); with CURVE=1 its learning
+#     curves (at each of $CURVE_K Euler steps) on its checkpoints kept every 2000 steps
+#     (every cell of the session keeps those then: ~0.9 GB each at `small`; none of them
+#     comes back, their figures do); and the chunk diagnostics of its final checkpoint.
+# Settings (environment): BUDGET (gpu-pilot, the grid's budget since session 35), SEEDS (42),
+# CELLS (flow,random), JOBS (2), CURVE (0), CURVE_K (the curves' Euler step counts, "10 1";
+# empty: no curves, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
 # curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
-# pytest -k expression), NOISE0 (1), LOG (runs/session). `$LOG/DONE` appears when all is finished.
+# pytest -k expression), NOISE0 (1), LOG (runs/session). `$LOG/DONE` appears when all is
+# finished. A `watch` with BUDGET unset reads the budget the session was started with
+# ($LOG/budget), so later calls need not repeat it.
 set -u
 cd "$(dirname "$0")/.."
-BUDGET=${BUDGET:-gpu-8k} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=${JOBS:-2}
-CURVE=${CURVE:-1} CURVE_K=${CURVE_K-10 1} CURVE_STEPS=${CURVE_STEPS:-all} NOISE0=${NOISE0:-1}
-GPU_TESTS=${GPU_TESTS:-1} LOG=${LOG:-runs/session}
+LOG=${LOG:-runs/session}
+# A watch packs the started session's budget: the one it wrote, unless BUDGET says otherwise.
+[ "${1:-}" = watch ] && [ -z "${BUDGET:-}" ] && [ -f "$LOG/budget" ] && BUDGET=$(cat "$LOG/budget")
+BUDGET=${BUDGET:-gpu-pilot} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=${JOBS:-2}
+CURVE=${CURVE:-0} CURVE_K=${CURVE_K-10 1} CURVE_STEPS=${CURVE_STEPS:-all} NOISE0=${NOISE0:-1}
+GPU_TESTS=${GPU_TESTS:-1}
 mkdir -p "$LOG"
 
 if [ "${1:-}" = watch ]; then
+  echo "watch: budget $BUDGET, log $LOG"
   end=$((SECONDS + ${2:-480}))
   while [ $SECONDS -lt $end ] && [ ! -f "$LOG/DONE" ]; do sleep 10; done
   cat "$LOG/card.txt" "$LOG/session.log" 2>/dev/null
@@ -51,6 +57,7 @@ export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.18}
 note() { echo "[$(date +%T)] $*" >> "$LOG/session.log"; }
 nvidia-smi -L > "$LOG/card.txt" 2>&1
+echo "$BUDGET" > "$LOG/budget"
 note "start: budget $BUDGET, cells $CELLS, seeds $SEEDS, $JOBS at a time"
 if [ "$GPU_TESTS" != 0 ]; then
   only=(); [ "$GPU_TESTS" != 1 ] && only=(-k "$GPU_TESTS")
@@ -60,7 +67,7 @@ fi
 python3 benchmarks/paper_table.py run --budget "$BUDGET" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" \
   --keep-every "$([ "$CURVE" = 1 ] && [ -n "$CURVE_K" ] && echo 2000 || echo 0)" --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
 GRID=$!
-if [ "$CURVE" = 1 ]; then
+if [[ ",$CELLS," == *,flow,* || $CELLS == all ]] && { [ "$CURVE" = 1 ] || [ "$NOISE0" = 1 ]; }; then
   first_seed=${SEEDS%%,*}
   run=runs/paper/$BUDGET-flow-s$first_seed
   read -r final suites episodes < <(python3 -c "import sys; sys.path.insert(0, 'benchmarks'); import paper_table as p; \
@@ -75,12 +82,14 @@ b = p.BUDGETS['$BUDGET']; print(b['overrides']['train.steps'], p.budget_suites('
           > "$LOG/eval-flow$k-noise0.log" 2>&1 && note "flow-$k at noise 0 done" || note "flow-$k at noise 0 FAILED"
       done
     fi
-    for k in $CURVE_K; do
-      python3 benchmarks/learning_curve.py --checkpoint "$run" --suite "$suites" --num-steps $k --episodes-per-task 10 \
-        --steps "$CURVE_STEPS" \
-        --seed "$first_seed" --out "$LOG/curve-flow$k" > "$LOG/curve-flow$k.log" 2>&1 \
-        && note "curve flow-$k done" || note "curve flow-$k FAILED"
-    done
+    if [ "$CURVE" = 1 ]; then
+      for k in $CURVE_K; do
+        python3 benchmarks/learning_curve.py --checkpoint "$run" --suite "$suites" --num-steps $k --episodes-per-task 10 \
+          --steps "$CURVE_STEPS" \
+          --seed "$first_seed" --out "$LOG/curve-flow$k" > "$LOG/curve-flow$k.log" 2>&1 \
+          && note "curve flow-$k done" || note "curve flow-$k FAILED"
+      done
+    fi
     python3 benchmarks/chunk_diagnostics.py --checkpoint "$run" --out "$LOG/diag-flow.json" > "$LOG/diag-flow.log" 2>&1 \
       && note "flow diagnostics done" || note "flow diagnostics FAILED") &
   fi

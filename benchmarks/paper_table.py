@@ -24,16 +24,16 @@ of a from-scratch one; the tables say so.
 
     # GPU: the grid's budget; finished cells are skipped, so repeat it to continue the grid
     # (benchmarks/gpu_session.sh runs a device session of it detached, with flow's curve)
-    python benchmarks/paper_table.py run --budget gpu-8k --seeds 42,43 --cells all --jobs 3 \\
+    python benchmarks/paper_table.py run --budget gpu-pilot --seeds 42,43 --cells all --jobs 3 \\
         --results docs/results/paper_grid.jsonl
     # with a time limit: stop starting cells that cannot finish, kill what runs past it
     # (cells cut at the deadline resume from their last checkpoint on the same machine)
-    python benchmarks/paper_table.py run --budget gpu-8k --seeds 42 --cells flow --deadline-s 540 ...
+    python benchmarks/paper_table.py run --budget gpu-pilot --seeds 42 --cells flow --deadline-s 540 ...
     # CPU smoke test of the whole pipeline (tiny model: numbers mean nothing)
     python benchmarks/paper_table.py run --budget cpu --cells flow,drift-pdtd --seeds 42 \\
         --results /tmp/grid.jsonl --runs-dir /tmp/grid
     # tables + chart
-    python benchmarks/paper_table.py table --results docs/results/paper_grid.jsonl --budget gpu-8k \\
+    python benchmarks/paper_table.py table --results docs/results/paper_grid.jsonl --budget gpu-pilot \\
         --latency docs/results/latency_methods_small64_h100.json --out docs/results.md
 
 Data: one demo dataset per data setting (generated once, seed 0, shared by every cell,
@@ -141,20 +141,18 @@ BUDGETS: dict[str, dict] = {
     # The session-3 pilot (docs/results.md): PDTD scored 0.15% of 2000 episodes at this
     # budget, so it is too small to decide anything; kept for that record.
     "gpu": {"overrides": _GPU_OVERRIDES, "episodes_per_task": 10, "save_every": 500},
-    # The same, 8x the steps: run with `--keep-every 2000` and benchmarks/learning_curve.py
-    # to find how many steps the flow baseline needs to clearly beat the random floor; the
-    # grid's budget is then chosen from that curve.
+    # The grid's budget since session 35: 8x the `gpu` budget's steps. Piloted with its
+    # checkpoints kept every 2000 steps and benchmarks/learning_curve.py (docs/results.md,
+    # "GPU pilot of the grid's budget"; one H200, seed 42): flow-10 sampled 13 of 400 against
+    # random's 0 (moved 190 against 11), level from 8000 steps on, and 139 of 400 at noise
+    # scale 0. The name stays `gpu-pilot` because the grid's records carry it.
     "gpu-pilot": {
         "overrides": {**_GPU_LONG_OVERRIDES, "train.steps": 16_000},
         "episodes_per_task": 10, "save_every": 2000,
     },
-    # The grid's budget: 4x the `gpu` budget's steps. Chosen from the device time a session
-    # has (docs/results.md, "Running the GPU grid"): three cells train side by side at about
-    # 41 steps/s together on one H100, so a session fills about five cells and the grid of
-    # 2 seeds x 9 trained cells fits four sessions. Flow's curve at 2000-step intervals
-    # (`--keep-every 2000`) shows whether it beats the random floor by its end. Session 13
-    # (one H100, seed 42): flow-10 1 of 400 against random's 0, not clearly above it; the
-    # `gpu-pilot` curves decide the grid's budget (docs/results.md).
+    # The grid's first budget, half the steps: session 13 (one H100, seed 42, demonstrator
+    # version 1) found flow-10 1 of 400 against random's 0, not clearly above the floor, so
+    # the grid moved to `gpu-pilot`. Kept for that record.
     "gpu-8k": {
         "overrides": {**_GPU_LONG_OVERRIDES, "train.steps": 8000},
         "episodes_per_task": 10, "save_every": 2000,
@@ -676,7 +674,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="train and evaluate grid cells, appending to the results file")
-    r.add_argument("--budget", default="gpu", choices=sorted(BUDGETS))
+    r.add_argument("--budget", default="gpu-pilot", choices=sorted(BUDGETS))
     r.add_argument("--cells", default="all", help=f"comma-separated, from {','.join(CELLS)}, or all")
     r.add_argument("--seeds", default="42,43")
     r.add_argument("--results", default="docs/results/paper_grid.jsonl")
@@ -693,7 +691,7 @@ def main(argv=None) -> int:
                         "~0.9 GB each at `small`)")
     t = sub.add_parser("table", help="assemble docs/results.md tables and the chart")
     t.add_argument("--results", default="docs/results/paper_grid.jsonl")
-    t.add_argument("--budget", default="gpu", choices=sorted(BUDGETS))
+    t.add_argument("--budget", default="gpu-pilot", choices=sorted(BUDGETS))
     t.add_argument("--latency", default=None, help="latency.json from benchmarks/latency.py --methods ...")
     t.add_argument("--out", default="docs/results.md")
     t.add_argument("--chart", default="docs/images/paper_results.png", help="bar chart PNG path")

@@ -224,3 +224,21 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     # a run's demonstrator is its checkpoints' record, so it holds once the dataset is gone
     shutil.rmtree(pt.data_dir(runs, "cpu"))
     assert [pt.demonstrator_of(runs / f"cpu-{c}-s42") for c in ("flow", "warm-start")] == [DEMONSTRATOR_VERSION] * 2
+
+
+def test_a_gpu_session_watch_packs_the_budget_its_session_was_started_with(tmp_path):
+    """Session 35's later watch calls left BUDGET unset and packed the default budget's
+    files, not the running session's: a watch now reads the budget the session wrote."""
+    script = ROOT / "benchmarks" / "gpu_session.sh"
+
+    def watched_budget(log, **env):
+        out = subprocess.run(["bash", str(script), "watch", "0"], capture_output=True, text=True, check=True,
+                             env={**{k: v for k, v in os.environ.items() if k not in ("BUDGET", "OUT")}, "LOG": str(log), **env})
+        return out.stdout.splitlines()[0]
+
+    started = tmp_path / "started"
+    started.mkdir()
+    (started / "budget").write_text("gpu-8k\n")
+    assert watched_budget(started) == f"watch: budget gpu-8k, log {started}"
+    assert watched_budget(started, BUDGET="gpu") == f"watch: budget gpu, log {started}"  # an explicit one wins
+    assert watched_budget(tmp_path / "never-started") == f"watch: budget gpu-pilot, log {tmp_path / 'never-started'}"
