@@ -425,13 +425,14 @@ def run_grid(args) -> int:
     env = _child_env(args.jobs)
     logs = runs_dir / "logs"
 
-    data_log = logs / f"data-{budget}.log"
-    print(f"[{0:5.0f}s] demo dataset {data_dir(runs_dir, budget)} (log {data_log})", flush=True)
-    proc = _spawn(["_data", "--budget", budget, "--runs-dir", str(runs_dir)], data_log, env)
-    if proc.wait() != 0:
-        print(f"dataset generation failed:\n{_tail(data_log)}", file=sys.stderr)
-        return 1
-    print(f"[{time.time() - t_start:5.0f}s] dataset ready", flush=True)
+    if any(CELLS[c].trains for c, _ in todo):  # the random floor alone needs no demos (~4 min on a GPU)
+        data_log = logs / f"data-{budget}.log"
+        print(f"[{0:5.0f}s] demo dataset {data_dir(runs_dir, budget)} (log {data_log})", flush=True)
+        proc = _spawn(["_data", "--budget", budget, "--runs-dir", str(runs_dir)], data_log, env)
+        if proc.wait() != 0:
+            print(f"dataset generation failed:\n{_tail(data_log)}", file=sys.stderr)
+            return 1
+        print(f"[{time.time() - t_start:5.0f}s] dataset ready", flush=True)
 
     running: list[Job] = []
     finished: set[tuple[str, int]] = set()

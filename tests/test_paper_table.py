@@ -226,6 +226,19 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     assert [pt.demonstrator_of(runs / f"cpu-{c}-s42") for c in ("flow", "warm-start")] == [DEMONSTRATOR_VERSION] * 2
 
 
+def test_the_random_floor_alone_generates_no_demos(tmp_path):
+    """A random policy learns nothing, so a run of the `random` cell alone skips the demo
+    dataset (about 4 minutes of a device session) and still records its row."""
+    results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
+    out = subprocess.run([sys.executable, str(SCRIPT), "run", "--budget", "cpu", "--cells", "random", "--seeds", "42",
+                          "--results", str(results), "--runs-dir", str(runs)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=600, env=ENV)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "demo dataset" not in out.stdout and not pt.data_dir(runs, "cpu").exists()
+    (record,) = [json.loads(line) for line in results.read_text().splitlines()]
+    assert (record["row"], record["train_steps"], record["overall"]["episodes"]) == ("random", 0, 10)
+
+
 def test_a_gpu_session_watch_packs_the_budget_its_session_was_started_with(tmp_path):
     """Session 35's later watch calls left BUDGET unset and packed the default budget's
     files, not the running session's: a watch now reads the budget the session wrote."""
