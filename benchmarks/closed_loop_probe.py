@@ -49,7 +49,8 @@ fingers arrive open?).
         [--lead RUN2 --lead-chunks K] [--hold-gripper open|closed [--release-within M]] --out OUT
 
 Writes ``OUT/closed_loop_r<R>_<noise>[_swap][_lead<K>][_held-<open|closed>[-until<CM>cm]]_seed<S>.json``
-and prints a summary. The references: ``--expert --replan-steps 1`` probes the scripted
+and prints a summary. The name says how a policy was probed, not which one, so OUT is one
+policy's folder: a report of another policy there is refused before the probe runs. The references: ``--expert --replan-steps 1`` probes the scripted
 demonstrators on the same episodes, ``--demos DATASET`` measures a dataset's demonstrations
 (jumps and gripper switches). ``--table DIR`` tabulates every probe report under DIR (seeds
 pooled), with, for led runs, the handoff table: each report records the control step at which
@@ -320,6 +321,19 @@ def _pct(x) -> str:
     return "—" if x is None else f"{100 * x:.0f}%"
 
 
+def _report_owner(path: pathlib.Path):
+    """The resolved run directory whose report ``path`` holds (None: the demonstrator's), or
+    False when there is no report there."""
+    if not path.is_file():
+        return False
+    run = json.loads(path.read_text()).get("run")
+    return None if run is None else str(pathlib.Path(run).resolve())
+
+
+def _report_owner_of(args) -> str | None:
+    return None if args.expert else str(pathlib.Path(args.checkpoint).resolve())
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", help="a run directory written by driftjax.train")
@@ -386,6 +400,15 @@ def main(argv=None) -> int:
     if args.release_within is not None and not (args.hold_gripper and args.release_within > 0):
         ap.error(f"--release-within needs --hold-gripper and a distance > 0 (metres), got {args.release_within}")
     out = output_dir(args.out, "closed_loop_*.json")
+    swap = "_swap" if args.swap_instruction else ""
+    lead = f"_lead{args.lead_chunks}" if args.lead else ""
+    held = f"_held-{args.hold_gripper}" if args.hold_gripper else ""
+    held += f"-until{100 * args.release_within:g}cm" if args.release_within else ""
+    path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}{lead}{held}_seed{args.seed}.json"
+    # The file name says how a policy was probed, not which policy: one folder per policy.
+    if (other := _report_owner(path)) is not False and other != _report_owner_of(args):
+        ap.error(f"--out {args.out}: {path.name} there is the report of {other or 'the demonstrator'}; "
+                 "give each policy its own --out folder")
     enable_compilation_cache()
     report = closed_loop_probe(None if args.expert else args.checkpoint, suite_name=args.suite,
                                episodes_per_task=args.episodes_per_task, seed=args.seed,
@@ -394,11 +417,6 @@ def main(argv=None) -> int:
                                swap_instruction=args.swap_instruction, lead_dir=args.lead,
                                lead_chunks=args.lead_chunks, hold_gripper=args.hold_gripper,
                                release_within=args.release_within)
-    swap = "_swap" if args.swap_instruction else ""
-    lead = f"_lead{args.lead_chunks}" if args.lead else ""
-    held = f"_held-{args.hold_gripper}" if args.hold_gripper else ""
-    held += f"-until{100 * args.release_within:g}cm" if args.release_within else ""
-    path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}{lead}{held}_seed{args.seed}.json"
     path.write_text(report_json(report))
     o, j = report["outcomes"], report["jumps"]
     print(f"{policy_name(report)}, {args.suite}, R = {args.replan_steps}, {args.noise} noise: "

@@ -311,6 +311,25 @@ def test_a_lead_plans_the_first_chunks_and_the_probed_policy_the_rest(tiny_run, 
         probe.main(["--checkpoint", str(tiny_run), "--lead", str(tiny_run), "--lead-chunks", "0", "--out", str(tmp_path)])
 
 
+def test_a_probe_never_overwrites_another_policys_report(tiny_run, tmp_path):
+    """Report names say how a policy was probed, not which: a second policy probed into the
+    same folder is refused before it runs, instead of replacing the first one's report."""
+    report = tmp_path / "closed_loop_r5_fresh_seed42.json"
+    report.write_text(json.dumps({"benchmark": "closed_loop_probe", "run": str(tmp_path / "another-run")}))
+    with pytest.raises(SystemExit):
+        probe.main(["--checkpoint", str(tiny_run), "--suite", "spatial", "--episodes-per-task", "1",
+                    "--out", str(tmp_path)])
+    assert json.loads(report.read_text())["run"] == str(tmp_path / "another-run")
+    acting_every_step = tmp_path / "closed_loop_r1_fresh_seed42.json"
+    acting_every_step.write_text(json.dumps({"benchmark": "closed_loop_probe", "run": str(tiny_run)}))
+    with pytest.raises(SystemExit):  # nor the demonstrator's over a policy's
+        probe.main(["--expert", "--replan-steps", "1", "--out", str(tmp_path)])
+    report.write_text(json.dumps({"benchmark": "closed_loop_probe", "run": str(tiny_run)}))
+    assert probe.main(["--checkpoint", str(tiny_run), "--suite", "spatial", "--episodes-per-task", "1",
+                       "--out", str(tmp_path)]) == 0  # its own report it replaces
+    assert json.loads(report.read_text())["outcomes"]["successes"] >= 0
+
+
 @pytest.fixture(scope="module")
 def finger_rollouts(tiny_run):
     """The tiny policy on two spatial episodes: ``run(**probe_rollout kwargs)`` and its free
