@@ -23,7 +23,7 @@ Every cell trains for the budget's steps, so a post-trained cell has seen twice 
 of a from-scratch one; the tables say so.
 
     # GPU: the grid's budget; finished cells are skipped, so repeat it to continue the grid
-    # (benchmarks/gpu_session.sh runs a device session of it detached, with flow's curve)
+    # (benchmarks/gpu_session.sh runs a device session of it detached, with flow's extras)
     python benchmarks/paper_table.py run --budget gpu-pilot --seeds 42,43 --cells all --jobs 3 \\
         --results docs/results/paper_grid.jsonl
     # with a time limit: stop starting cells that cannot finish, kill what runs past it
