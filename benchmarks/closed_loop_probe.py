@@ -52,11 +52,12 @@ Writes ``OUT/closed_loop_r<R>_<noise>[_swap][_lead<K>][_held-<open|closed>[-unti
 and prints a summary. The name says how a policy was probed, not which one, so OUT is one
 policy's folder: a report of another policy there is refused before the probe runs. The
 references: ``--expert --replan-steps 1`` probes the scripted demonstrators on the same
-episodes, ``--demos DATASET`` measures a dataset's demonstrations (jumps and gripper switches). ``--table DIR`` tabulates every probe report under DIR (seeds
-pooled), with, for led runs, the handoff table: each report records the control step at which
-every outcome first held, so a led run and its lead's own run on the same episodes, identical
-up to the handoff, are compared on what each moves after it. Only the C backend: the probe
-records every executed action, which the MJX rollout keeps on the device.
+episodes, ``--demos DATASET`` measures a dataset's demonstrations (jumps and gripper switches).
+``--table DIR`` tabulates every probe report under DIR (seeds pooled), with, for led runs, the
+handoff table: each report records the control step at which every outcome first held, so a led
+run and its lead's own run on the same episodes, identical up to the handoff, are compared on
+what each moves after it. Only the C backend: the probe records every executed action, which
+the MJX rollout keeps on the device.
 
 This file runs the rollouts and writes the reports; the figures are computed by
 ``probe_statistics.py`` and the tables by ``probe_tables.py``.
