@@ -74,7 +74,7 @@ if [[ ",$CELLS," == *,flow,* || $CELLS == all ]] && { [ "$CURVE" = 1 ] || [ "$NO
 b = p.BUDGETS['$BUDGET']; print(b['overrides']['train.steps'], p.budget_suites('$BUDGET'), b['episodes_per_task'])")
   until [ -d "$run/checkpoints/$final" ] || ! kill -0 $GRID 2>/dev/null; do sleep 5; done
   if [ -d "$run/checkpoints/$final" ]; then
-    note "flow trained; its deterministic evaluation, learning curves and chunk diagnostics start"
+    note "flow trained; its extras start (noise-0 evaluation: NOISE0=$NOISE0, curves: CURVE=$CURVE, chunk diagnostics)"
     (if [ "$NOISE0" = 1 ]; then
       for k in 10 5 1; do
         python3 -m driftjax.evaluate --checkpoint "$run" --suite "$suites" --num-steps $k --noise-scale 0 \
