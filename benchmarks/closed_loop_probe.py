@@ -323,11 +323,14 @@ def _pct(x) -> str:
 
 
 def _report_owner(path: pathlib.Path):
-    """The resolved run directory whose report ``path`` holds (None: the demonstrator's), or
-    False when there is no report there."""
+    """The resolved run directory whose report ``path`` holds (None: the demonstrator's),
+    False when there is no file there, "" when the file is not a readable probe report."""
     if not path.is_file():
         return False
-    run = json.loads(path.read_text()).get("run")
+    try:
+        run = json.loads(path.read_text())["run"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
     return None if run is None else str(pathlib.Path(run).resolve())
 
 
@@ -408,8 +411,8 @@ def main(argv=None) -> int:
     path = out / f"closed_loop_r{args.replan_steps}_{args.noise}{swap}{lead}{held}_seed{args.seed}.json"
     # The file name says how a policy was probed, not which policy: one folder per policy.
     if (other := _report_owner(path)) is not False and other != _report_owner_of(args):
-        ap.error(f"--out {args.out}: {path.name} there is the report of {other or 'the demonstrator'}; "
-                 "give each policy its own --out folder")
+        whose = "not a readable probe report" if other == "" else f"the report of {other or 'the demonstrator'}"
+        ap.error(f"--out {args.out}: {path.name} there is {whose}; give each policy its own --out folder")
     enable_compilation_cache()
     report = closed_loop_probe(None if args.expert else args.checkpoint, suite_name=args.suite,
                                episodes_per_task=args.episodes_per_task, seed=args.seed,

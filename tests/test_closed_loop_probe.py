@@ -320,6 +320,11 @@ def test_a_probe_never_overwrites_another_policys_report(tiny_run, tmp_path):
         probe.main(["--checkpoint", str(tiny_run), "--suite", "spatial", "--episodes-per-task", "1",
                     "--out", str(tmp_path)])
     assert json.loads(report.read_text())["run"] == str(tmp_path / "another-run")
+    report.write_text('{"benchmark": "closed_loop_probe", "run": ')  # cut short: nor a file it cannot read
+    with pytest.raises(SystemExit):
+        probe.main(["--checkpoint", str(tiny_run), "--suite", "spatial", "--episodes-per-task", "1",
+                    "--out", str(tmp_path)])
+    assert report.read_text().endswith('"run": ')
     acting_every_step = tmp_path / "closed_loop_r1_fresh_seed42.json"
     acting_every_step.write_text(json.dumps({"benchmark": "closed_loop_probe", "run": str(tiny_run)}))
     with pytest.raises(SystemExit):  # nor the demonstrator's over a policy's
