@@ -492,12 +492,15 @@ def test_the_shipped_demonstrator_comparison_is_its_reports():
     assert "approach closed, tasks not begun by a push" in text and "within 3.5 cm" in text
 
 
-def test_the_shipped_release_probe_is_its_reports():
-    """docs/results/closed_loop_goal_release: the four goal policies of training seed 42 on
-    version-2 demos, retrained in session 34, probed free and with their fingers held open until they
-    come within 3 and within 1.5 cm of the named cube, on the same 500 episodes; the
-    demonstrator held closed until 3.5 cm. closed_loop.md is what --table makes of them."""
-    folder = SHIPPED.parent / "closed_loop_goal_release"
+@pytest.mark.parametrize("folder_name, with_expert", [("closed_loop_goal_release", True),
+                                                      ("closed_loop_goal_release_s43", False)])
+def test_the_shipped_release_probe_is_its_reports(folder_name, with_expert):
+    """docs/results/closed_loop_goal_release (training seed 42, session 34) and its _s43 twin
+    (training seed 43, session 35): the four goal policies on version-2 demos probed free and
+    with their fingers held open until they come within 3 and within 1.5 cm of the named cube,
+    on the same 500 episodes; beside seed 42's, the demonstrator held closed until 3.5 cm.
+    closed_loop.md is what --table makes of them."""
+    folder = SHIPPED.parent / folder_name
     reports = [json.loads(p.read_text()) for p in sorted(folder.rglob("closed_loop_*.json"))]
     assert (folder / "closed_loop.md").read_text() == probe_tables.report_tables(reports) + "\n"
     assert {(r["seed"], r["episodes_per_task"], r["suite"], r["noise"], r["demonstrator"]) for r in reports} == \
@@ -519,7 +522,10 @@ def test_the_shipped_release_probe_is_its_reports():
         at3, at15 = np.asarray(near["gripper_release"]["step"]), np.asarray(nearer["gripper_release"]["step"])
         assert np.all(at3[at15 >= 0] >= 0) and np.all(at3[at15 >= 0] <= at15[at15 >= 0])
     expert = [r for r in reports if r["method"] == "expert"]
-    assert len(expert) == 1 and expert[0]["gripper_held"] == "closed"
+    assert len(expert) == int(with_expert)
+    if not with_expert:
+        return
+    assert expert[0]["gripper_held"] == "closed"
     assert expert[0]["gripper_release"]["within_m"] == 0.035
     assert expert[0]["outcomes"]["raised"] == 450 and expert[0]["outcomes"]["successes"] >= 495
 
