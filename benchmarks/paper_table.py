@@ -29,6 +29,9 @@ of a from-scratch one; the tables say so.
     # with a time limit: stop starting cells that cannot finish, kill what runs past it
     # (cells cut at the deadline resume from their last checkpoint on the same machine)
     python benchmarks/paper_table.py run --budget gpu-pilot --seeds 42 --cells flow --deadline-s 540 ...
+    # from another shell: cut one cell of that running grid (say, to let the other finish in
+    # the time left); its checkpoints stay, the next run resumes it
+    python benchmarks/paper_table.py cut --budget gpu-pilot --cells drift-chunk --seeds 42
     # CPU smoke test of the whole pipeline (tiny model: numbers mean nothing)
     python benchmarks/paper_table.py run --budget cpu --cells flow,drift-pdtd --seeds 42 \\
         --results /tmp/grid.jsonl --runs-dir /tmp/grid
@@ -390,6 +393,25 @@ def _spawn(args_list: list[str], log: pathlib.Path, env: dict) -> subprocess.Pop
                             env=env, cwd=ROOT)
 
 
+def cut_request(runs_dir: pathlib.Path, budget: str, cell: str, seed: int) -> pathlib.Path:
+    """The file whose presence asks a running grid to cut one cell (``paper_table.py cut``):
+    killed if it runs (its checkpoints stay, so a later run resumes it), not started if it
+    waits. Killing the cell's process by a pattern would also match the scheduler, whose
+    command line names every cell."""
+    return runs_dir / "logs" / f"{budget}-{cell}-s{seed}.cut"
+
+
+def request_cut(args) -> int:
+    runs_dir = pathlib.Path(args.runs_dir).resolve()
+    for s in (int(s) for s in args.seeds.split(",")):
+        for c in cell_names(args.cells):
+            path = cut_request(runs_dir, args.budget, c, s)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(f"cut asked for at {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+            print(f"asked the running grid to cut {c} s{s} ({path})", flush=True)
+    return 0
+
+
 def _tail(path: pathlib.Path, n: int = 15) -> str:
     try:
         return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
@@ -438,10 +460,20 @@ def run_grid(args) -> int:
     finished: set[tuple[str, int]] = set()
     failed: set[tuple[str, int]] = set()
     estimate = args.cell_estimate_s
+    for c, s in todo:  # a request left by an earlier run is not this run's
+        cut_request(runs_dir, budget, c, s).unlink(missing_ok=True)
     while todo or running:
         elapsed = time.time() - t_start
         for job in list(running):
             rc = job.proc.poll()
+            if rc is None and cut_request(runs_dir, budget, job.cell, job.seed).exists():
+                job.proc.kill()
+                job.proc.wait()
+                running.remove(job)
+                failed.add((job.cell, job.seed))
+                print(f"[{elapsed:5.0f}s] cut {job.cell} s{job.seed} as asked (not recorded; the next run on this "
+                      "machine resumes it from its last checkpoint)", flush=True)
+                continue
             if rc is None:
                 if args.deadline_s and elapsed > args.deadline_s:
                     job.proc.kill()
@@ -471,6 +503,11 @@ def run_grid(args) -> int:
         for c, s in list(todo):
             if len(running) >= args.jobs:
                 break
+            if cut_request(runs_dir, budget, c, s).exists():
+                todo.remove((c, s))
+                failed.add((c, s))
+                print(f"[{time.time() - t_start:5.0f}s] not starting {c} s{s}: cut as asked", flush=True)
+                continue
             parent = CELLS[c].parent
             if parent:
                 if (parent, s) in failed:
@@ -699,6 +736,11 @@ def main(argv=None) -> int:
     t.add_argument("--demonstrator", type=int, default=None,
                    help="tabulate only runs that learned from this demonstrator version's demos "
                         "(default: the newest among the budget's records)")
+    k = sub.add_parser("cut", help="ask the grid running with this budget and runs dir to cut cells (resumable)")
+    k.add_argument("--budget", default="gpu-pilot", choices=sorted(BUDGETS))
+    k.add_argument("--cells", required=True, help=f"comma-separated, from {','.join(CELLS)}, or all")
+    k.add_argument("--seeds", required=True)
+    k.add_argument("--runs-dir", default="runs/paper")
     d = sub.add_parser("_data")
     d.add_argument("--budget", required=True)
     d.add_argument("--runs-dir", required=True)
@@ -717,6 +759,8 @@ def main(argv=None) -> int:
         return run_grid(args)
     if args.command == "table":
         return make_tables(args)
+    if args.command == "cut":
+        return request_cut(args)
     if args.command == "_data":
         child_data(args.budget, pathlib.Path(args.runs_dir))
         return 0

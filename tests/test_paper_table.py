@@ -255,3 +255,46 @@ def test_a_gpu_session_watch_packs_the_budget_its_session_was_started_with(tmp_p
     assert watched_budget(started) == f"watch: budget gpu-8k, log {started}"
     assert watched_budget(started, BUDGET="gpu") == f"watch: budget gpu, log {started}"  # an explicit one wins
     assert watched_budget(tmp_path / "never-started") == f"watch: budget gpu-pilot, log {tmp_path / 'never-started'}"
+
+
+def test_a_cut_request_stops_one_cell_and_the_grid_goes_on(tmp_path, monkeypatch, capsys):
+    """Session 36 killed a cell by a pattern of its name and killed the grid with it (its
+    command line names every cell), losing the other cell's record: `paper_table.py cut`
+    asks the grid instead. A running cell is killed, a waiting one is not started, the
+    rest run and are recorded, and a request left over from an earlier run is ignored."""
+    import time
+
+    results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
+    spawned = []
+
+    def fake_spawn(args_list, log, env):
+        opts = dict(zip(args_list[1::2], args_list[2::2]))  # args_list[0] is "_cell"
+        seed = int(opts["--seed"])
+        spawned.append(seed)
+        if seed == 42:  # asked to cut while it runs, and seed 43 while it waits
+            assert pt.main(["cut", "--budget", "cpu", "--cells", "random", "--seeds", "42,43",
+                            "--runs-dir", str(runs)]) == 0
+            return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+        record = _record("random", seed, [0.0] * 4, budget="cpu", cell="random")
+        pathlib.Path(opts["--out-json"]).write_text(json.dumps([record]))
+        return subprocess.Popen([sys.executable, "-c", "pass"])
+
+    monkeypatch.setattr(pt, "_spawn", fake_spawn)
+    stale = pt.cut_request(runs.resolve(), "cpu", "random", 44)
+    stale.parent.mkdir(parents=True)
+    stale.write_text("left by an earlier run\n")
+    t0 = time.time()
+    rc = pt.main(["run", "--budget", "cpu", "--cells", "random", "--seeds", "42,43,44", "--results", str(results),
+                  "--runs-dir", str(runs), "--jobs", "1"])
+    out = capsys.readouterr().out
+    assert rc == 1 and time.time() - t0 < 60, out  # the 120-s cell was killed, not waited for
+    assert spawned == [42, 44]
+    assert "cut random s42 as asked" in out and "not starting random s43: cut as asked" in out
+    assert [json.loads(line)["seed"] for line in results.read_text().splitlines()] == [44]
+    assert not stale.exists()
+
+
+def test_a_gpu_session_cut_names_its_cells_and_seeds(tmp_path):
+    out = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_session.sh"), "cut", "drift-chunk"],
+                         capture_output=True, text=True, env={**os.environ, "LOG": str(tmp_path)})
+    assert out.returncode == 2 and "usage: gpu_session.sh cut CELLS SEEDS" in out.stderr
