@@ -19,7 +19,8 @@
 #     score (docs/results.md, "Sampling temperature and steps"); with CURVE=1 its learning
 #     curves (at each of $CURVE_K Euler steps) on its checkpoints kept every 2000 steps
 #     (every cell of the session keeps those then: ~0.9 GB each at `small`; none of them
-#     comes back, their figures do); and the chunk diagnostics of its final checkpoint.
+#     comes back, their figures do). (Every trained cell records the chunk diagnostics of
+#     its final checkpoint with its rows, flow's included: `paper_table.py`.)
 # Settings (environment): BUDGET (gpu-pilot, the grid's budget since session 35), SEEDS (42),
 # CELLS (flow,random), JOBS (2), CURVE (0), CURVE_K (the curves' Euler step counts, "10 1";
 # empty: no curves, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
@@ -83,7 +84,7 @@ if [[ ",$CELLS," == *,flow,* || $CELLS == all ]] && { [ "$CURVE" = 1 ] || [ "$NO
 b = p.BUDGETS['$BUDGET']; print(b['overrides']['train.steps'], p.budget_suites('$BUDGET'), b['episodes_per_task'])")
   until [ -d "$run/checkpoints/$final" ] || ! kill -0 $GRID 2>/dev/null; do sleep 5; done
   if [ -d "$run/checkpoints/$final" ]; then
-    note "flow trained; its extras start (noise-0 evaluation: NOISE0=$NOISE0, curves: CURVE=$CURVE, chunk diagnostics)"
+    note "flow trained; its extras start (noise-0 evaluation: NOISE0=$NOISE0, curves: CURVE=$CURVE)"
     (if [ "$NOISE0" = 1 ]; then
       for k in 10 5 1; do
         python3 -m driftjax.evaluate --checkpoint "$run" --suite "$suites" --num-steps $k --noise-scale 0 \
@@ -98,9 +99,7 @@ b = p.BUDGETS['$BUDGET']; print(b['overrides']['train.steps'], p.budget_suites('
           --seed "$first_seed" --out "$LOG/curve-flow$k" > "$LOG/curve-flow$k.log" 2>&1 \
           && note "curve flow-$k done" || note "curve flow-$k FAILED"
       done
-    fi
-    python3 benchmarks/chunk_diagnostics.py --checkpoint "$run" --out "$LOG/diag-flow.json" > "$LOG/diag-flow.log" 2>&1 \
-      && note "flow diagnostics done" || note "flow diagnostics FAILED") &
+    fi) &
   fi
 fi
 wait $GRID && note "grid done" || note "grid: some cells failed (see $LOG/grid.log)"

@@ -9,9 +9,12 @@ Trains and evaluates any subset of the grid
 
 under one fixed budget (a named set of config overrides: preset, image size, steps, batch,
 siblings, data, evaluation episodes; `BUDGETS`), and appends each finished cell's results
-to a JSONL file, so the grid fills up across several GPU sessions. `table` then assembles
-the Markdown tables (per suite and overall, mean ± sample std over seeds, NFE and latency
-columns) into docs/results.md and draws the bar chart.
+to a JSONL file, so the grid fills up across several GPU sessions. Each trained row's record
+carries benchmarks/chunk_diagnostics.py's report on the cell's final checkpoint (per action
+channel: amplitude, mode coverage, the instruction's effect). `table` then assembles the
+Markdown tables (per suite and overall, mean ± sample std over seeds, NFE and latency
+columns; the diagnostics' per-channel figures per method) into docs/results.md and draws
+the bar chart.
 
 The post-training cells follow the paper (Sec. IV-A, V-D): the `flow` run of the same seed
 plays the flow-pretrained pi0.5, then
@@ -162,7 +165,7 @@ BUDGETS: dict[str, dict] = {
     },
     # What a 2-core CPU fills in about half an hour per seed: `tiny` at 32 px, 4 demos per
     # task. Far too small to learn the tasks; it runs every cell end to end for real.
-    "cpu-grid": {"overrides": _CPU_GRID_OVERRIDES, "episodes_per_task": 2},
+    "cpu-grid": {"overrides": _CPU_GRID_OVERRIDES, "episodes_per_task": 2, "diagnostics": {"batch": 16, "siblings": 8}},
     # CPU smoke budget for the tests (cpu-grid, shrunk): every code path in a minute.
     "cpu": {
         "overrides": {
@@ -173,8 +176,15 @@ BUDGETS: dict[str, dict] = {
         },
         "episodes_per_task": 1,
         "suites": "spatial",
+        "diagnostics": {"batch": 4, "siblings": 2},
     },
 }
+
+
+# The chunk diagnostics every trained cell records with its rows (conditions x chunks
+# generated per condition): benchmarks/chunk_diagnostics.py's defaults, which session 36
+# timed at 34 s with the compile on an H100 at `small`. A budget may set its own.
+DIAGNOSTICS = {"batch": 64, "siblings": 16}
 
 
 def budget_suites(budget: str) -> str:
@@ -306,6 +316,27 @@ def child_data(budget: str, runs_dir: pathlib.Path) -> None:
     prepare_data(config, config.model.image_size)
 
 
+def cell_diagnostics(run: pathlib.Path, budget: str, num_steps: int | None) -> dict | None:
+    """benchmarks/chunk_diagnostics.py's report on a trained cell's final checkpoint, sampled
+    as its row is (``num_steps``; None: the method's own): per action channel the chunks'
+    amplitude against the demos', their spread, their nearest distance to the demo, the
+    instruction's effect and the drifting field's geometry, the evidence the analysis
+    compares methods by. None, with the error printed, if the diagnosis fails: it never
+    costs a cell its evaluation."""
+    from chunk_diagnostics import diagnose  # benchmarks/ is on sys.path, as for any script here
+
+    size = BUDGETS[budget].get("diagnostics", DIAGNOSTICS)
+    t0 = time.time()
+    try:
+        report = diagnose(run, None, size["batch"], size["siblings"], seed=0, num_steps=num_steps)
+    except Exception as e:  # noqa: BLE001 - printed, and the cell is recorded without it
+        print(f"chunk diagnostics of {run} failed ({type(e).__name__}: {e}); recording the cell without them",
+              flush=True)
+        return None
+    report["seconds"] = round(time.time() - t0, 1)
+    return report
+
+
 def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_json: pathlib.Path,
                videos: int = 0, keep_every: int = 0) -> None:
     """Trains one cell, evaluates its rows (``videos`` GIFs per suite of the first row, in
@@ -344,12 +375,14 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
             num_steps=row.num_steps, use_ema=True, seed=seed, videos=videos if row is CELLS[cell].rows[0] else 0,
             random_actions=not CELLS[cell].trains, out_dir=pathlib.Path(config.run_dir) / "eval",
         )
+        eval_s = time.time() - t1
+        diagnostics = cell_diagnostics(rd, budget, row.num_steps) if CELLS[cell].trains else None
         records.append({
             "budget": budget, "cell": cell, "row": row.name, "seed": seed, "nfe": row.nfe,
             "device": jax.devices()[0].device_kind,
             "demonstrator": demonstrator,
             "train_steps": int(config.train.steps) if CELLS[cell].trains else 0,
-            "train_seconds": round(train_s, 1), "eval_seconds": round(time.time() - t1, 1),
+            "train_seconds": round(train_s, 1), "eval_seconds": round(eval_s, 1),
             "resumed_from_step": resumed_from,  # train_seconds covers only the steps after it
             "final_metrics": metrics,
             "overall": report["overall"],
@@ -359,6 +392,7 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
             "budget_overrides": BUDGETS[budget]["overrides"], "cell_overrides": CELLS[cell].overrides,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "videos": [v for s in report["suites"] for v in s.get("videos", [])],
+            "chunk_diagnostics": diagnostics,
         })
     out_json.write_text(json.dumps(records))
 
@@ -567,9 +601,10 @@ def fmt_pct(values: list[float]) -> str:
 
 
 def aggregate(records: list[dict], budget: str, demonstrator: int | None = None) -> dict[str, dict]:
-    """Per row: seeds, per suite/overall the list of success rates (one per seed), and
+    """Per row: seeds, per suite/overall the list of success rates (one per seed),
     "raised": the overall rate of episodes that raised the task's object (seeds whose record
-    has it; results from before the milestone existed lack it).
+    has it; results from before the milestone existed lack it), and "diagnostics": the
+    chunk-diagnostics reports of the seeds whose record has one.
 
     The first record of a (row, seed) counts; repeats (a parent retrained on another
     machine so its children could start) are ignored. ``demonstrator``: only records whose
@@ -584,7 +619,9 @@ def aggregate(records: list[dict], budget: str, demonstrator: int | None = None)
             continue
         seen.add((r["row"], r["seed"]))
         entry = rows.setdefault(r["row"], {"seeds": [], "nfe": r["nfe"], "overall": [], "raised": [],
-                                           "devices": set(), **{s: [] for s in SUITES}})
+                                           "devices": set(), "diagnostics": [], **{s: [] for s in SUITES}})
+        if r.get("chunk_diagnostics"):
+            entry["diagnostics"].append({**r["chunk_diagnostics"], "seed": r["seed"]})
         entry["seeds"].append(r["seed"])
         entry["overall"].append(r["overall"]["rate"])
         if "raised" in r["overall"]:
@@ -627,6 +664,44 @@ def markdown_table(agg: dict, names: tuple[str, ...], latency: dict | None) -> s
                      + " | ".join(fmt_pct(e[s]) for s in SUITES)
                      + f" | **{fmt_pct(e['overall'])}** | {raised} | {','.join(map(str, sorted(e['seeds'])))} |")
     return "\n".join(lines)
+
+
+# The per-channel figures of the cells' chunk diagnostics that the analysis reads, each a
+# function of one report giving one value per channel (None where undefined).
+DIAGNOSTIC_FIGURES = (
+    ("amplitude ratio: the chunks' swing about the demos' mean over the demos' own (1: as wide, "
+     "below 1: damped)", lambda d: d["amplitude_ratio"]),
+    ("nearest sibling over nearest other demo: how close the closest of a condition's chunks comes "
+     "to its demo, against demos of other conditions (below 1: the demo's mode is covered)",
+     lambda d: [a / b if b else None for a, b in zip(d["nearest_sibling"], d["nearest_other_demo"])]),
+    ("instruction effect: how far swapping the instruction moves the chunks, over the demos' "
+     "spread (0: the instruction is ignored)", lambda d: (d.get("instruction_swap") or {}).get("effect")),
+)
+
+
+def diagnostics_tables(agg: dict, names: tuple[str, ...]) -> str:
+    """Markdown: for each of ``DIAGNOSTIC_FIGURES`` a table of rows × action channels, the
+    mean over the seeds whose record has a diagnosis (listed in the last column); "" when no
+    row has one."""
+    present = [n for n in names if agg.get(n, {}).get("diagnostics")]
+    if not present:
+        return ""
+    by_name = rows_by_name()
+    channels = agg[present[0]]["diagnostics"][0]["channels"]
+    out = []
+    for title, figure in DIAGNOSTIC_FIGURES:
+        head = "| method | " + " | ".join(f"`{c}`" for c in channels) + " | seeds |"
+        lines = [f"{title[0].upper()}{title[1:]}.", "", head, "|" + "---|" * (head.count("|") - 1)]
+        for name in present:
+            per_seed = [figure(d) for d in agg[name]["diagnostics"]]
+            cells = []
+            for i in range(len(channels)):
+                vals = [v[i] for v in per_seed if v is not None and v[i] is not None]
+                cells.append(f"{statistics.fmean(vals):.2f}" if vals else "—")
+            seeds = ",".join(str(s) for s in sorted(d["seed"] for d in agg[name]["diagnostics"]))
+            lines.append(f"| {by_name[name].label} | " + " | ".join(cells) + f" | {seeds} |")
+        out.append("\n".join(lines))
+    return "\n\n".join(out)
 
 
 def bar_chart(agg: dict, names: tuple[str, ...], path: pathlib.Path, title: str) -> None:
@@ -683,6 +758,10 @@ def make_tables(args) -> int:
         lat_line = (f"Latency: median end-to-end chunk time at batch 1 (`benchmarks/latency.py`, "
                     f"{latency.get('device')}, {latency.get('dtype')}, {latency.get('image_size')} px, "
                     f"H = {latency['runs'][0].get('horizon')}).")
+    diag, size = diagnostics_tables(agg, tuple(dict.fromkeys(MAIN_ROWS + ABLATION_ROWS))), b.get("diagnostics", DIAGNOSTICS)
+    diag_section = [f"### What the chunks look like (`benchmarks/chunk_diagnostics.py` on each cell's final checkpoint, "
+                    f"sampled as its row is: {size['batch']} training frames × {size['siblings']} chunks, normalized "
+                    "units)", diag] if diag else []
     body = "\n\n".join([
         budget_line,
         "Success rate (%), mean ± sample std over seeds. raised: the share of all episodes (%) in which "
@@ -695,6 +774,7 @@ def make_tables(args) -> int:
         markdown_table(agg, ABLATION_ROWS, latency),
         lat_line,
         f"![overall success per method]({os.path.relpath(chart, out.resolve().parent)})",
+        *diag_section,
     ])
     bar_chart(agg, tuple(dict.fromkeys(MAIN_ROWS + ABLATION_ROWS)), chart, f"tabletop suites, budget {args.budget}")
     text = out.read_text() if out.is_file() else "# Results\n\n" + BEGIN + "\n" + END + "\n"

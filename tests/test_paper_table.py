@@ -187,6 +187,10 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
         assert set(r["suites"]) == {"spatial"} and r["suites"]["spatial"]["episodes"] == 10
         assert 0.0 <= r["overall"]["rate"] <= 1.0
     assert {r["nfe"] for r in records if r["cell"] == "flow"} == {1, 10}
+    for r in records:  # each row's chunks diagnosed as the row samples them, at the budget's size
+        d = r["chunk_diagnostics"]
+        assert (d["batch"], d["siblings"], d["step"]) == (4, 2, 20) and d["channels"][-1] == "grip"
+        assert d["num_steps"] == r["nfe"] and len(d["amplitude_ratio"]) == 7 and d["seconds"] > 0
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=ENV)
     assert again.returncode == 0 and "0 to run" in again.stdout
     assert len(results.read_text().splitlines()) == 3
@@ -203,6 +207,7 @@ def test_cpu_grid_runs_end_to_end_and_resumes(tmp_path):
     assert "pi0.5 (flow matching, 10 steps)" in text and "Warm-start" in text
     assert f"demonstrator of version {DEMONSTRATOR_VERSION} (driftjax/envs/expert.py)." in text
     assert "](chart.png)" in text and chart.stat().st_size > 1000
+    assert "### What the chunks look like" in text and "4 training frames × 2 chunks" in text
 
     # benchmarks/chunk_diagnostics.py on the trained flow checkpoint (its own training data).
     diag = tmp_path / "diag.json"
@@ -298,3 +303,30 @@ def test_a_gpu_session_cut_names_its_cells_and_seeds(tmp_path):
     out = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_session.sh"), "cut", "drift-chunk"],
                          capture_output=True, text=True, env={**os.environ, "LOG": str(tmp_path)})
     assert out.returncode == 2 and "usage: gpu_session.sh cut CELLS SEEDS" in out.stderr
+
+
+def test_diagnostics_tables_average_each_channel_over_the_seeds_that_have_one(monkeypatch, capsys):
+    def report(amplitude, effect):
+        return {"channels": ["dx", "grip"], "amplitude_ratio": amplitude, "nearest_sibling": [0.1, 0.2],
+                "nearest_other_demo": [0.2, 0.0], "instruction_swap": effect and {"effect": effect}}
+
+    records = [_record("drift-pdtd", 42, [0.0] * 4, chunk_diagnostics=report([0.2, 1.0], [0.5, None])),
+               _record("drift-pdtd", 43, [0.0] * 4, chunk_diagnostics=report([0.4, None], None)),
+               _record("drift-pdtd", 44, [0.0] * 4),  # recorded before the grid diagnosed its cells
+               _record("flow-10", 42, [0.0] * 4)]
+    agg = pt.aggregate(records, "gpu")
+    text = pt.diagnostics_tables(agg, pt.MAIN_ROWS)
+    amplitude, nearest, effect = text.split("\n\n")[1::2]
+    assert "| DriftingVLA (PDTD) | 0.30 | 1.00 | 42,43 |" in amplitude and "flow" not in amplitude
+    assert "| DriftingVLA (PDTD) | 0.50 | — | 42,43 |" in nearest  # a zero denominator is undefined
+    assert "| DriftingVLA (PDTD) | 0.50 | — | 42,43 |" in effect
+    assert pt.diagnostics_tables(pt.aggregate(records[3:], "gpu"), pt.MAIN_ROWS) == ""
+
+    import chunk_diagnostics
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no dataset here")
+
+    monkeypatch.setattr(chunk_diagnostics, "diagnose", broken)
+    assert pt.cell_diagnostics(pathlib.Path("run"), "cpu", None) is None
+    assert "chunk diagnostics of run failed (RuntimeError: no dataset here)" in capsys.readouterr().out
