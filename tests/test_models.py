@@ -315,17 +315,21 @@ def test_every_head_trains_a_step_and_samples(trained, method):
     assert bool(jnp.all(jnp.isfinite(acts)))
 
 
-def test_bf16_compute_with_fp32_params_is_finite():
+@pytest.mark.parametrize("method", M.METHODS)
+def test_bf16_compute_with_fp32_params_is_finite(method):
+    """The GPU grid trains every method in bfloat16 (MeanFlow's JVP and SnapFlow's second
+    time input included): a dtype clash there would cost a device session, not a CPU run."""
     cfg = M.get_preset("tiny", dtype="bfloat16")
-    params = M.init_params(cfg, jax.random.key(17), method="drift")
+    params = M.init_params(cfg, jax.random.key(17), method=method)
     batch = make_batch(cfg, jax.random.key(18))
-    loss_fn = make_loss("drift", cfg, num_siblings=4)
+    loss_fn = make_loss(method, cfg, **({"num_siblings": 4} if method == "drift" else {}))
 
     @jax.jit
     def run(p, key):
         (loss, _), g = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, key)
         cache = M.encode_prefix(p, cfg, batch["obs"])
-        return loss, g, cache.k.dtype == jnp.bfloat16, M.sample_from_cache(p, cfg, cache, batch["actions"], method="flow", num_steps=2)
+        return loss, g, cache.k.dtype == jnp.bfloat16, M.sample_from_cache(p, cfg, cache, batch["actions"], method=method,
+                                                                           num_steps=2)
 
     loss, g, cache_is_bf16, acts = run(params, jax.random.key(19))
     assert np.isfinite(float(loss))
