@@ -25,7 +25,10 @@
 # CELLS (flow,random), JOBS (2), CURVE (0), CURVE_K (the curves' Euler step counts, "10 1";
 # empty: no curves, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
 # curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
-# pytest -k expression), NOISE0 (1), LOG (runs/session). `$LOG/DONE` appears when all is
+# pytest -k expression), NOISE0 (1), LOG (runs/session), DEADLINE (seconds from the start:
+# 0, none; else `paper_table.py --deadline-s`, which cuts the running cell furthest from
+# done when the cells together would end past it, so the others do: set it to the device
+# time left at the first call less ~120 s, for the machine's start and the last watch). `$LOG/DONE` appears when all is
 # finished. A `watch` with BUDGET unset reads the budget the session was started with
 # ($LOG/budget), so later calls need not repeat it; so does a `cut CELLS SEEDS`, which asks
 # the running grid to kill those cells (or not start them) and go on with the rest: killing
@@ -38,7 +41,7 @@ LOG=${LOG:-runs/session}
 [[ ${1:-} == watch || ${1:-} == cut ]] && [ -z "${BUDGET:-}" ] && [ -f "$LOG/budget" ] && BUDGET=$(cat "$LOG/budget")
 BUDGET=${BUDGET:-gpu-pilot} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=${JOBS:-2}
 CURVE=${CURVE:-0} CURVE_K=${CURVE_K-10 1} CURVE_STEPS=${CURVE_STEPS:-all} NOISE0=${NOISE0:-1}
-GPU_TESTS=${GPU_TESTS:-1}
+GPU_TESTS=${GPU_TESTS:-1} DEADLINE=${DEADLINE:-0}
 mkdir -p "$LOG"
 
 if [ "${1:-}" = watch ]; then
@@ -68,13 +71,13 @@ export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.18}
 note() { echo "[$(date +%T)] $*" >> "$LOG/session.log"; }
 nvidia-smi -L > "$LOG/card.txt" 2>&1
 echo "$BUDGET" > "$LOG/budget"
-note "start: budget $BUDGET, cells $CELLS, seeds $SEEDS, $JOBS at a time"
+note "start: budget $BUDGET, cells $CELLS, seeds $SEEDS, $JOBS at a time, deadline ${DEADLINE} s (0: none)"
 if [ "$GPU_TESTS" != 0 ]; then
   only=(); [ "$GPU_TESTS" != 1 ] && only=(-k "$GPU_TESTS")
   (python3 -m pytest -q -m gpu ${only[@]+"${only[@]}"} tests/test_expert.py tests/test_evaluate.py > "$LOG/gpu-tests.log" 2>&1 \
     && note "gpu tests passed" || note "gpu tests FAILED") &
 fi
-python3 benchmarks/paper_table.py run --budget "$BUDGET" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" \
+python3 benchmarks/paper_table.py run --budget "$BUDGET" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" --deadline-s "$DEADLINE" \
   --keep-every "$([ "$CURVE" = 1 ] && [ -n "$CURVE_K" ] && echo 2000 || echo 0)" --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
 GRID=$!
 if [[ ",$CELLS," == *,flow,* || $CELLS == all ]] && { [ "$CURVE" = 1 ] || [ "$NOISE0" = 1 ]; }; then

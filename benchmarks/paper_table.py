@@ -29,8 +29,9 @@ of a from-scratch one; the tables say so.
     # (benchmarks/gpu_session.sh runs a device session of it detached, with flow's extras)
     python benchmarks/paper_table.py run --budget gpu-pilot --seeds 42,43 --cells all --jobs 3 \\
         --results docs/results/paper_grid.jsonl
-    # with a time limit: stop starting cells that cannot finish, kill what runs past it
-    # (cells cut at the deadline resume from their last checkpoint on the same machine)
+    # with a time limit: stop starting cells that cannot finish, cut the running cell furthest
+    # from done when the running cells together would end past it, kill what runs past it
+    # (cells cut resume from their last checkpoint on the same machine)
     python benchmarks/paper_table.py run --budget gpu-pilot --seeds 42 --cells flow --deadline-s 540 ...
     # from another shell: cut one cell of that running grid (say, to let the other finish in
     # the time left); its checkpoints stay, the next run resumes it
@@ -54,6 +55,7 @@ import dataclasses
 import json
 import os
 import pathlib
+import re
 import shutil
 import statistics
 import subprocess
@@ -446,6 +448,51 @@ def request_cut(args) -> int:
     return 0
 
 
+_STEP_LINE = re.compile(r"^step (\d+)/(\d+) .* ([0-9.]+) steps/s$", re.MULTILINE)
+
+
+def training_progress(log: pathlib.Path) -> tuple[int, int, float] | None:
+    """(step, total steps, steps/s) of the newest progress line of a cell's training log
+    (driftjax.train prints one every `log_every` steps); None before the second line, since
+    the first one's rate includes the train step's compile."""
+    try:
+        with log.open("rb") as f:
+            f.seek(max(0, log.stat().st_size - 8192))
+            lines = _STEP_LINE.findall(f.read().decode(errors="replace"))
+    except OSError:
+        return None
+    if len(lines) < 2:
+        return None
+    step, total, rate = lines[-1]
+    return int(step), int(total), float(rate)
+
+
+def cuts_for_deadline(progress: list[tuple[int, float, float] | None], time_left: float) -> list[int]:
+    """Which of the running cells to cut so that the others end before a deadline.
+
+    ``progress``: per running cell (remaining training steps, steps/s, seconds its
+    evaluation still needs), None while its rate is not known yet. One training saturates
+    the card (session 36: two drifting trainings ran at 16.9 steps/s each, one alone at
+    34.7), so the card's throughput is the sum of the running rates, whichever cells are
+    left to share it, and they end, at the latest, after all their remaining steps at that
+    throughput plus the longest evaluation. While that is past ``time_left``, the cell
+    furthest from done is cut (its steps are the most to save), until the rest fit or one
+    is left (the deadline itself stops that one). Returns indices into ``progress``; none
+    while any rate is unknown.
+    """
+    if len(progress) < 2 or any(p is None for p in progress):
+        return []
+    throughput = max(sum(p[1] for p in progress), 1e-9)
+    left = sorted(range(len(progress)), key=lambda i: progress[i][0])  # nearest to done first
+    cuts = []
+    while len(left) > 1:
+        steps = sum(progress[i][0] for i in left)
+        if steps / throughput + max(progress[i][2] for i in left) <= time_left:
+            break
+        cuts.append(left.pop())
+    return cuts
+
+
 def _tail(path: pathlib.Path, n: int = 15) -> str:
     try:
         return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
@@ -533,6 +580,21 @@ def run_grid(args) -> int:
                 failed.add((job.cell, job.seed))
                 print(f"[{elapsed:5.0f}s] FAILED {job.cell} s{job.seed} (rc {rc}); log {job.log}:\n{_tail(job.log)}",
                       flush=True)
+        if args.deadline_s and len(running) > 1:  # cut what would keep the others from ending in time
+            progress = []
+            for job in running:
+                p = training_progress(job.log)
+                tail = args.eval_estimate_s * len(CELLS[job.cell].rows)
+                progress.append(p and (p[1] - p[0], p[2], tail) if CELLS[job.cell].trains else (0, 0.0, tail))
+            for i in cuts_for_deadline(progress, args.deadline_s - elapsed):
+                job = running[i]
+                job.proc.kill()
+                job.proc.wait()
+                failed.add((job.cell, job.seed))
+                print(f"[{elapsed:5.0f}s] cut {job.cell} s{job.seed} ({progress[i][0]} steps left): the running cells "
+                      f"would not all end before the deadline ({args.deadline_s:.0f} s); the others go on, and the next "
+                      "run on this machine resumes it from its last checkpoint", flush=True)
+            running = [j for j in running if (j.cell, j.seed) not in failed]
         # Launch what is ready.
         for c, s in list(todo):
             if len(running) >= args.jobs:
@@ -799,7 +861,11 @@ def main(argv=None) -> int:
     r.add_argument("--runs-dir", default="runs/paper")
     r.add_argument("--jobs", type=int, default=1, help="cells trained at once (they share the device)")
     r.add_argument("--deadline-s", type=float, default=0.0,
-                   help="stop starting cells that would end after this many seconds, kill what runs past it")
+                   help="seconds from the start: do not start cells that would end after it, cut running cells "
+                        "that would keep the others from ending before it, kill what runs past it")
+    r.add_argument("--eval-estimate-s", type=float, default=170.0,
+                   help="seconds a cell's row needs after training (evaluation and diagnostics: ~170 s on an H100 "
+                        "at gpu-pilot), for the deadline's projection")
     r.add_argument("--videos", type=int, default=0, help="GIFs per suite for --video-cells (first seed only)")
     r.add_argument("--video-cells", default="drift-pdtd,flow", help="cells whose evaluation writes --videos")
     r.add_argument("--cell-estimate-s", type=float, default=0.0,

@@ -1,5 +1,6 @@
 """benchmarks/paper_table.py: grid cells, aggregation over seeds, and one real CPU run."""
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -330,3 +331,57 @@ def test_diagnostics_tables_average_each_channel_over_the_seeds_that_have_one(mo
     monkeypatch.setattr(chunk_diagnostics, "diagnose", broken)
     assert pt.cell_diagnostics(pathlib.Path("run"), "cpu", None) is None
     assert "chunk diagnostics of run failed (RuntimeError: no dataset here)" in capsys.readouterr().out
+
+
+def test_training_progress_reads_the_newest_rate_after_the_compile(tmp_path):
+    log = tmp_path / "cell.log"
+    assert pt.training_progress(log) is None  # not written yet
+    log.write_text("first step (compile included) in 85 s\nstep 250/16000 loss 7.0 lr 2.49e-04 2.47 steps/s\n")
+    assert pt.training_progress(log) is None  # that rate includes the compile
+    log.write_text(log.read_text() + "step 500/16000 loss 6.79 lr 3.00e-04 16.26 steps/s\neval: ...\n")
+    assert pt.training_progress(log) == (500, 16000, 16.26)
+
+
+@pytest.mark.parametrize("progress, time_left, cuts", [
+    # session 36 at step 7000 of two drifting cells, 16.9 steps/s each, with 936 s left:
+    # 18,000 steps at 33.8/s + 170 s = 703 s fits (the cut made that day by hand was not needed)
+    ([(9000, 16.9, 170), (9000, 16.9, 170)], 936, []),
+    # with 500 s left (14,000 steps: 584 s) they do not: the cell furthest from done goes,
+    # the other (5000 steps at the whole card's 33.8 steps/s, 148 s, + 170 s) ends in time
+    ([(5000, 16.9, 170), (9000, 16.9, 170)], 500, [1]),
+    ([(9000, 16.9, 170), (5000, 16.9, 170), (7000, 16.9, 170)], 350, [0, 2]),
+    ([(9000, 16.9, 170), (5000, 16.9, 170), (7000, 16.9, 170)], 500, [0]),
+    ([(0, 0.0, 170), (9000, 16.9, 170)], 100, [1]),  # a cell evaluating counts its evaluation only
+    ([(5000, 16.9, 170), None], 10, []),  # a rate not known yet: no decision
+    ([(90000, 16.9, 170)], 10, []),  # one cell is never cut for another: the deadline stops it
+])
+def test_cuts_for_deadline_keep_the_cells_nearest_to_done(progress, time_left, cuts):
+    assert pt.cuts_for_deadline(progress, time_left) == cuts
+
+
+def test_the_grid_cuts_the_cell_that_would_keep_the_other_past_the_deadline(tmp_path, monkeypatch, capsys):
+    results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
+    monkeypatch.setitem(pt.CELLS, "fake-train", dataclasses.replace(pt.CELLS["random"], trains=True))
+    monkeypatch.setattr(pt, "data_dir", lambda *a: tmp_path / "no-data")
+
+    def fake_spawn(args_list, log, env):
+        if args_list[0] == "_data":
+            return subprocess.Popen([sys.executable, "-c", "pass"])
+        opts = dict(zip(args_list[1::2], args_list[2::2]))
+        seed = int(opts["--seed"])
+        step = {42: 9000, 43: 1000}[seed]  # seed 42 is nearly done, seed 43 barely started
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text(f"step {step - 250}/10000 loss 1 lr 1e-4 100.0 steps/s\nstep {step}/10000 loss 1 lr 1e-4 100.0 steps/s\n")
+        if seed == 43:
+            return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+        record = _record("random", seed, [0.0] * 4, budget="cpu", cell="fake-train")
+        script = f"import time, pathlib; time.sleep(4); pathlib.Path({opts['--out-json']!r}).write_text({json.dumps([record])!r})"
+        return subprocess.Popen([sys.executable, "-c", script])
+
+    monkeypatch.setattr(pt, "_spawn", fake_spawn)
+    # together: 10,000 steps at 200 steps/s + 1 s = 51 s > 30; seed 42's 1000 alone: 6 s
+    rc = pt.main(["run", "--budget", "cpu", "--cells", "fake-train", "--seeds", "42,43", "--results", str(results),
+                  "--runs-dir", str(runs), "--jobs", "2", "--deadline-s", "30", "--eval-estimate-s", "1"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "cut fake-train s43 (9000 steps left)" in out and "cut fake-train s42" not in out, out
+    assert [json.loads(line)["seed"] for line in results.read_text().splitlines()] == [42]
