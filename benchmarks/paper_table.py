@@ -543,26 +543,26 @@ def run_grid(args) -> int:
     estimate = args.cell_estimate_s
     for c, s in todo:  # a request left by an earlier run is not this run's
         cut_request(runs_dir, budget, c, s).unlink(missing_ok=True)
+
+    def stop(job: Job, what: str) -> None:
+        """Kills a running cell, unrecorded; its checkpoints stay for the next run to resume."""
+        job.proc.kill()
+        job.proc.wait()
+        running.remove(job)
+        failed.add((job.cell, job.seed))
+        print(f"[{time.time() - t_start:5.0f}s] {what} (not recorded; the next run on this machine resumes it from "
+              "its last checkpoint)", flush=True)
+
     while todo or running:
         elapsed = time.time() - t_start
         for job in list(running):
             rc = job.proc.poll()
             if rc is None and cut_request(runs_dir, budget, job.cell, job.seed).exists():
-                job.proc.kill()
-                job.proc.wait()
-                running.remove(job)
-                failed.add((job.cell, job.seed))
-                print(f"[{elapsed:5.0f}s] cut {job.cell} s{job.seed} as asked (not recorded; the next run on this "
-                      "machine resumes it from its last checkpoint)", flush=True)
+                stop(job, f"cut {job.cell} s{job.seed} as asked")
                 continue
             if rc is None:
                 if args.deadline_s and elapsed > args.deadline_s:
-                    job.proc.kill()
-                    job.proc.wait()
-                    running.remove(job)
-                    failed.add((job.cell, job.seed))
-                    print(f"[{elapsed:5.0f}s] killed {job.cell} s{job.seed} at the deadline (not recorded; the next "
-                          "run on this machine resumes it from its last checkpoint)", flush=True)
+                    stop(job, f"killed {job.cell} s{job.seed} at the deadline")
                 continue
             running.remove(job)
             took = time.time() - job.started
@@ -586,15 +586,9 @@ def run_grid(args) -> int:
                 p = training_progress(job.log)
                 tail = args.eval_estimate_s * len(CELLS[job.cell].rows)
                 progress.append(p and (p[1] - p[0], p[2], tail) if CELLS[job.cell].trains else (0, 0.0, tail))
-            for i in cuts_for_deadline(progress, args.deadline_s - elapsed):
-                job = running[i]
-                job.proc.kill()
-                job.proc.wait()
-                failed.add((job.cell, job.seed))
-                print(f"[{elapsed:5.0f}s] cut {job.cell} s{job.seed} ({progress[i][0]} steps left): the running cells "
-                      f"would not all end before the deadline ({args.deadline_s:.0f} s); the others go on, and the next "
-                      "run on this machine resumes it from its last checkpoint", flush=True)
-            running = [j for j in running if (j.cell, j.seed) not in failed]
+            for i, job in [(i, running[i]) for i in cuts_for_deadline(progress, args.deadline_s - elapsed)]:
+                stop(job, f"cut {job.cell} s{job.seed} ({progress[i][0]} steps left): the running cells would not all "
+                          f"end before the deadline ({args.deadline_s:.0f} s), the others go on")
         # Launch what is ready.
         for c, s in list(todo):
             if len(running) >= args.jobs:
