@@ -583,9 +583,14 @@ def run_grid(args) -> int:
         if args.deadline_s and len(running) > 1:  # cut what would keep the others from ending in time
             progress = []
             for job in running:
-                p = training_progress(job.log)
                 tail = args.eval_estimate_s * len(CELLS[job.cell].rows)
-                progress.append(p and (p[1] - p[0], p[2], tail) if CELLS[job.cell].trains else (0, 0.0, tail))
+                if not CELLS[job.cell].trains:  # the random floor only evaluates
+                    progress.append((0, 0.0, tail))
+                elif (p := training_progress(job.log)) is None:
+                    progress.append(None)
+                else:
+                    step, total, rate = p
+                    progress.append((total - step, rate, tail))
             for i, job in [(i, running[i]) for i in cuts_for_deadline(progress, args.deadline_s - elapsed)]:
                 stop(job, f"cut {job.cell} s{job.seed} ({progress[i][0]} steps left): the running cells would not all "
                           f"end before the deadline ({args.deadline_s:.0f} s), the others go on")
