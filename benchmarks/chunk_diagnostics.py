@@ -27,7 +27,12 @@ reports per action channel (normalized units, valid steps only):
     sibling-to-sibling distance in the channel's group, and ``pdtd_demo_weight``, the
     demo's softmax weight among a sibling's references at each temperature; the same for
     the single chunk-wise group (``chunk_demo_*``) for comparison. A large ratio and a
-    weight near zero mean the siblings form a tight cluster that sees mostly itself.
+    weight near zero mean the siblings form a tight cluster that sees mostly itself;
+  * where the objective's gradient goes, on the same siblings: ``pdtd_ruler``, each
+    channel's ruler, and ``pdtd_grad_share`` (``chunk_grad_share`` for the chunk-wise
+    field), each channel's share of the squared gradient the loss sends to the chunks.
+    PDTD's loss is taken in x / eta_d, so its share is close to 1 / ruler^2 normalized:
+    the tightest channels pull hardest (docs/drifting.md, "Where the gradient goes").
 
 ``instruction_swap`` asks whether the policy reads its instruction: each condition is given
 the instruction of another condition with a different one (same images, state and noise),
@@ -285,10 +290,21 @@ def diagnose(run_dir: pathlib.Path, data: pathlib.Path | None, batch: int, sibli
     train_siblings = int(policy.config["drift"]["num_siblings"]) if policy.method == "drift" else 8
     field_sibs = jnp.asarray(generated[:, :min(train_siblings, siblings)])
     for geometry in ("pdtd", "chunk"):
-        _, m = pdtd_loss(field_sibs, *field_inputs, geometry=geometry, temperatures=temperatures)
+        def loss_of(sibs, geometry=geometry):
+            return pdtd_loss(sibs, *field_inputs, geometry=geometry, temperatures=temperatures)
+
+        grad, m = jax.grad(loss_of, has_aux=True)(field_sibs)
         keep = slice(0, dims) if geometry == "pdtd" else slice(None)
         stats[f"{geometry}_demo_distance_ratio"] = np.asarray(m["demo_distance_ratio_per_group"])[keep].tolist()
         stats[f"{geometry}_demo_weight"] = np.asarray(m["demo_weight_per_group"])[keep].tolist()
+        # Where the objective's gradient on the chunks goes: each channel's share of its
+        # squared norm. PDTD regresses x / eta_d, so a channel's raw gradient scales as
+        # 1 / eta_d (eta_d = ruler_d / sqrt(H)): the channels with the smallest ruler pull
+        # hardest on the shared generator.
+        per_channel = np.asarray(jnp.sum(jnp.square(grad.astype(jnp.float32)), axis=(0, 1, 2)))[:dims]
+        stats[f"{geometry}_grad_share"] = (per_channel / max(per_channel.sum(), 1e-30)).tolist()
+        if geometry == "pdtd":
+            stats["pdtd_ruler"] = np.asarray(m["ruler_per_group"])[:dims].tolist()
     stats["field_siblings"] = int(field_sibs.shape[1])
     if policy.method == "flow":
         mask = common.coord_mask(mb, mb["actions"].shape)
@@ -309,15 +325,17 @@ def _cell(value: float | None) -> str:
 def format_table(result: dict) -> str:
     keys = ("unconditional", "sibling_mean_error", "nearest_sibling", "nearest_other_demo", "sibling_spread",
             "amplitude_ratio")
-    lines = ["| channel | " + " | ".join(keys) + " | pdtd energy (per rho) | demo distance ratio | demo weight (per rho) |",
-             "|---" * (len(keys) + 4) + "|"]
+    lines = ["| channel | " + " | ".join(keys) + " | pdtd energy (per rho) | demo distance ratio | demo weight (per rho) "
+             "| pdtd ruler | pdtd gradient share |",
+             "|---" * (len(keys) + 6) + "|"]
     weights = lambda w: ", ".join(f"{v:.2g}" for v in w)  # noqa: E731
     for d, name in enumerate(result["channels"]):
         energy = ", ".join(f"{e:.3g}" for e in result["pdtd_energy"][d])
         lines.append(f"| {name} | " + " | ".join(_cell(result[k][d]) for k in keys) + f" | {energy} | "
-                     f"{result['pdtd_demo_distance_ratio'][d]:.2f} | {weights(result['pdtd_demo_weight'][d])} |")
+                     f"{result['pdtd_demo_distance_ratio'][d]:.2f} | {weights(result['pdtd_demo_weight'][d])} | "
+                     f"{result['pdtd_ruler'][d]:.3f} | {result['pdtd_grad_share'][d]:.3f} |")
     lines.append(f"| all (one chunk-wise group) |" + " |" * (len(keys) + 1) +
-                 f" {result['chunk_demo_distance_ratio'][0]:.2f} | {weights(result['chunk_demo_weight'][0])} |")
+                 f" {result['chunk_demo_distance_ratio'][0]:.2f} | {weights(result['chunk_demo_weight'][0])} | | |")
     swap = result.get("instruction_swap")
     if swap:
         lines += ["", f"| instruction swapped ({swap['conditions']} conditions) | " + " | ".join(result["channels"]) + " |",

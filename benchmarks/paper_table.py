@@ -737,6 +737,9 @@ DIAGNOSTIC_FIGURES = (
      lambda d: [a / b if b else None for a, b in zip(d["nearest_sibling"], d["nearest_other_demo"])]),
     ("instruction effect: how far swapping the instruction moves the chunks, over the demos' "
      "spread (0: the instruction is ignored)", lambda d: (d.get("instruction_swap") or {}).get("effect")),
+    ("PDTD's gradient share: each channel's part of the squared gradient the PDTD loss would send "
+     "to these chunks (1/7 = 0.14 when even; close to 1 / ruler², docs/drifting.md)",
+     lambda d: d.get("pdtd_grad_share")),
 )
 
 

@@ -211,6 +211,7 @@ def pdtd_loss(
     *,
     geometry: str = "pdtd",
     temperatures: Sequence[float] = DEFAULT_TEMPERATURES,
+    equalize_gradient: bool = False,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Drifting loss of generated sibling chunks against demonstrations (paper Eq. 35).
 
@@ -225,9 +226,16 @@ def pdtd_loss(
       geometry: ``"pdtd"`` (one group per channel, H coordinates each), ``"chunk"`` (one
         group of H*D coordinates) or ``"step"`` (one group per timestep, D coordinates).
       temperatures: softmax bandwidths rho of the multi-scale field.
+      equalize_gradient: not the paper's. False (the paper): the loss is taken in each
+        group's normalized coordinates x_bar = x / eta, so a group's gradient on ``generated``
+        is V / eta, largest where the ruler is smallest. True: each coordinate's squared error
+        is weighted by its group's eta over the mean eta, so every group's gradient is
+        V / mean(eta), the field's own size whatever the group's ruler. The field, and with
+        it every metric, is the same (docs/drifting.md, "Where the gradient goes").
 
     Returns:
-      loss: () float32, mean over valid (i, g, h, d) of (x_bar - sg(x_bar + V))^2.
+      loss: () float32, mean over valid (i, g, h, d) of (x_bar - sg(x_bar + V))^2 (weighted by
+        eta / mean(eta) with ``equalize_gradient``).
       metrics: ``drift_energy/rho=<t>`` () mean F^2 before RMS normalisation, averaged over
         the groups that hold any valid coordinate, per temperature; ``ruler`` () the mean
         ruler over those groups; ``demo_weight/rho=<t>`` () the demonstration's mean softmax
@@ -272,6 +280,8 @@ def pdtd_loss(
     target = jax.lax.stop_gradient(x_bar + field)
     maskf = jnp.broadcast_to(mask[:, None], x.shape).astype(jnp.float32)
     num_valid = jnp.maximum(jnp.sum(maskf), 1.0)
+    if equalize_gradient:  # eta is under stop_gradient: a per-coordinate constant weight
+        maskf = maskf * eta / (jnp.sum(jnp.broadcast_to(eta, x.shape) * maskf) / num_valid)
     loss = jnp.sum(jnp.square(x_bar - target) * maskf) / num_valid
 
     group_valid = jnp.any(_to_groups(mask, geometry), axis=(1, 2)).astype(jnp.float32)  # (K,)

@@ -26,6 +26,10 @@ def base_config() -> ml_collections.ConfigDict:
     c.drift.geometry = "pdtd"  # pdtd | chunk | step
     c.drift.num_siblings = 8  # G
     c.drift.temperatures = (0.02, 0.05, 0.2)
+    # Not the paper's: weight each group's loss by its coordinate scale eta, so every
+    # channel's gradient has the field's size whatever its ruler (docs/drifting.md, "Where
+    # the gradient goes"). False is DriftingVLA as published.
+    c.drift.equalize_gradient = False
 
     c.init = ml_collections.ConfigDict()
     # A driftjax run directory (e.g. a flow-trained one) or an openpi params checkpoint.

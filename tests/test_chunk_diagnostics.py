@@ -224,3 +224,33 @@ def test_the_shipped_frame_window_table_is_the_reports_beside_it():
     assert (shipped / "chunk_diagnostics.md").read_text() == cd.swap_table(reports) + "\n"
     first = [r for r in reports if r["frames"] == [0, 1]]
     assert len(first) == 12 and all(r["batch"] == 64 for r in first)
+
+
+def test_the_gradient_shares_are_each_channels_part_of_the_whole(tiny_run):
+    result = cd.diagnose(tiny_run, None, batch=4, siblings=2, seed=0)
+    dims = len(result["channels"])
+    for key in ("pdtd_grad_share", "chunk_grad_share"):
+        assert len(result[key]) == dims and min(result[key]) >= 0 and sum(result[key]) == pytest.approx(1.0)
+    assert len(result["pdtd_ruler"]) == dims and min(result["pdtd_ruler"]) > 0
+
+
+@pytest.mark.parametrize("policy", ["pdtd", "chunk", "step", "flow"])
+@pytest.mark.parametrize("seed", [42, 43])
+def test_the_shipped_gradient_shares_say_what_results_md_reads_from_them(policy, seed):
+    """docs/results.md, "Where PDTD's gradient goes": on goal checkpoints of both seeds,
+    PDTD's gradient share per channel is its 1 / ruler^2 normalized (within 0.02); on the
+    PDTD-trained policies `daz` takes more than half of it and `dz`, `day` under 2 %."""
+    import json
+    import pathlib
+
+    shipped = pathlib.Path(__file__).resolve().parents[1] / "docs" / "results" / "pdtd_gradient_share"
+    report = json.loads((shipped / f"{policy}-s{seed}.json").read_text())
+    assert (report["step"], report["batch"], report["siblings"]) == (16000, 64, 16)
+    assert report["method"] == ("flow" if policy == "flow" else "drift")
+    ruler, share = np.asarray(report["pdtd_ruler"]), np.asarray(report["pdtd_grad_share"])
+    np.testing.assert_allclose(share, ruler ** -2 / np.sum(ruler ** -2), atol=0.02)
+    by_channel = dict(zip(report["channels"], share))
+    if policy == "pdtd":
+        assert by_channel["daz"] > 0.5 and by_channel["dz"] < 0.02 and by_channel["day"] < 0.02
+    else:
+        assert max(share) < 0.5

@@ -124,6 +124,25 @@ def test_pdtd_channels_are_geometrically_independent():
     assert diff > 1e-2 * np.abs(np.asarray(grad_c[..., others])).max()
 
 
+def test_a_pdtd_channel_scaled_by_c_gets_1_over_c_of_the_gradient():
+    """The other side of that independence: PDTD regresses x / eta_d, with a field that does
+    not depend on the channel's scale, so shrinking a channel's values (its siblings and its
+    demo) by c leaves the loss as it is and multiplies that channel's gradient by 1 / c.
+    A channel whose siblings have collapsed onto each other and the demo pulls on the
+    shared generator harder the tighter it is (docs/drifting.md, "Where the gradient
+    goes")."""
+    gen, demo = _inputs(3)
+    c = 0.1
+    small_gen, small_demo = gen.copy(), demo.copy()
+    small_gen[..., 1] *= c
+    small_demo[..., 1] *= c
+    loss, grad, _ = _loss_and_grad(gen, demo, None, None, "pdtd")
+    loss_s, grad_s, _ = _loss_and_grad(small_gen, small_demo, None, None, "pdtd")
+    _assert_close(loss_s, loss, rtol=1e-4)
+    _assert_close(grad_s[..., 1], np.asarray(grad[..., 1]) / c, rtol=1e-4)
+    _assert_close(grad_s[..., [0, 2, 3]], grad[..., [0, 2, 3]], rtol=1e-5)
+
+
 @pytest.mark.parametrize("geometry", GEOMETRIES)
 def test_sibling_permutation_equivariance(geometry):
     gen, demo = _inputs(4)
@@ -267,3 +286,34 @@ def test_bad_arguments_raise():
         pdtd_loss(gen, demo, None, np.ones((B + 1, H), bool))
     with pytest.raises(ValueError, match="temperatures"):
         pdtd_loss(gen, demo, temperatures=(0.0,))
+
+
+@pytest.mark.parametrize("geometry", GEOMETRIES)
+def test_equalize_gradient_gives_every_group_the_fields_size(geometry):
+    """The ablation knob (not the paper's): the same field, each group's gradient V / mean(eta)
+    instead of V / eta_d. Shrinking one channel by c then leaves every gradient as it is, and
+    under chunk-wise drifting (one group, one eta) nothing changes at all."""
+    gen, demo = _inputs(4)
+    c = 0.1
+    small_gen, small_demo = gen.copy(), demo.copy()
+    small_gen[..., 1] *= c
+    small_demo[..., 1] *= c
+
+    def loss_grad(g, d, equalize):
+        f = lambda x: pdtd_loss(x, d, geometry=geometry, equalize_gradient=equalize)  # noqa: E731
+        (loss, metrics), grad = jax.value_and_grad(f, has_aux=True)(jnp.asarray(g))
+        return loss, np.asarray(grad), metrics
+
+    loss, grad, metrics = loss_grad(gen, demo, False)
+    loss_eq, grad_eq, metrics_eq = loss_grad(gen, demo, True)
+    _assert_close(metrics_eq["ruler_per_group"], metrics["ruler_per_group"])  # the field is the same
+    if geometry == "chunk":
+        _assert_close(loss_eq, loss, rtol=1e-5)
+        _assert_close(grad_eq, grad, rtol=1e-5)
+    # In raw units V / mean(eta) per coordinate: shrinking channel 1 changes mean(eta) only.
+    _, grad_eq_s, metrics_s = loss_grad(small_gen, small_demo, True)
+    if geometry == "pdtd":
+        eta = np.asarray(metrics["ruler_per_group"]) / np.sqrt(H)
+        eta_s = np.asarray(metrics_s["ruler_per_group"]) / np.sqrt(H)
+        _assert_close(grad_eq_s, grad_eq * eta.mean() / eta_s.mean(), rtol=1e-4)
+        assert not np.allclose(grad_eq[..., 1], grad[..., 1])

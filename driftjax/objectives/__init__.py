@@ -28,6 +28,7 @@ def make_loss(
     num_siblings: int = 8,
     freeze_backbone: bool = False,
     temperatures: Sequence[float] = DEFAULT_TEMPERATURES,
+    equalize_gradient: bool = False,
     meanflow_fm_fraction: float = 0.75,
 ):
     """Builds ``loss_fn(params, batch, key) -> (loss, metrics)`` for one method.
@@ -39,6 +40,8 @@ def make_loss(
       freeze_backbone: stop gradients into every backbone leaf (Expert-only ablation); the
         backbone's gradient is then exactly zero.
       temperatures: drifting temperatures (drift only).
+      equalize_gradient: every drifting group's gradient the field's size, whatever its
+        ruler (drift only; not the paper's: ``driftjax.drifting.pdtd_loss``).
       meanflow_fm_fraction: fraction of the batch with r = t (meanflow only).
 
     Initialising from a flow checkpoint is done on the params, not here: keep them as they
@@ -52,7 +55,8 @@ def make_loss(
     if num_siblings < 2 and method == "drift":
         raise ValueError(f"drifting needs at least 2 siblings, got num_siblings={num_siblings}")
     if method == "drift":
-        inner = functools.partial(drift_loss, geometry=geometry, num_siblings=num_siblings, temperatures=temperatures)
+        inner = functools.partial(drift_loss, geometry=geometry, num_siblings=num_siblings, temperatures=temperatures,
+                                  equalize_gradient=equalize_gradient)
     elif method == "flow":
         inner = flow_loss
     elif method == "meanflow":

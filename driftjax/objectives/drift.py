@@ -27,6 +27,7 @@ def drift_loss(
     geometry: str = "pdtd",
     num_siblings: int = 8,
     temperatures: Sequence[float] = DEFAULT_TEMPERATURES,
+    equalize_gradient: bool = False,
 ):
     actions = batch["actions"].astype(jnp.float32)
     b, h, a = actions.shape
@@ -34,7 +35,8 @@ def drift_loss(
     noise = jax.random.normal(key, (b, num_siblings, h, a))
     generated = policy.generate_siblings(params, config, cache, noise)
     loss, metrics = pdtd_loss(
-        generated, actions, batch.get("dim_mask"), batch.get("step_mask"), geometry=geometry, temperatures=temperatures
+        generated, actions, batch.get("dim_mask"), batch.get("step_mask"), geometry=geometry, temperatures=temperatures,
+        equalize_gradient=equalize_gradient,
     )
     mask = common.coord_mask(batch, actions.shape)
     sq = jnp.square(jax.lax.stop_gradient(generated) - actions[:, None])
