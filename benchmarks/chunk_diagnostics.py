@@ -329,11 +329,13 @@ def format_table(result: dict) -> str:
              "| pdtd ruler | pdtd gradient share |",
              "|---" * (len(keys) + 6) + "|"]
     weights = lambda w: ", ".join(f"{v:.2g}" for v in w)  # noqa: E731
+    unknown = [None] * len(result["channels"])  # reports from before session 36 lack these
+    ruler, share = result.get("pdtd_ruler") or unknown, result.get("pdtd_grad_share") or unknown
     for d, name in enumerate(result["channels"]):
         energy = ", ".join(f"{e:.3g}" for e in result["pdtd_energy"][d])
         lines.append(f"| {name} | " + " | ".join(_cell(result[k][d]) for k in keys) + f" | {energy} | "
                      f"{result['pdtd_demo_distance_ratio'][d]:.2f} | {weights(result['pdtd_demo_weight'][d])} | "
-                     f"{result['pdtd_ruler'][d]:.3f} | {result['pdtd_grad_share'][d]:.3f} |")
+                     f"{_cell(ruler[d])} | {_cell(share[d])} |")
     lines.append(f"| all (one chunk-wise group) |" + " |" * (len(keys) + 1) +
                  f" {result['chunk_demo_distance_ratio'][0]:.2f} | {weights(result['chunk_demo_weight'][0])} | | |")
     swap = result.get("instruction_swap")

@@ -745,8 +745,9 @@ DIAGNOSTIC_FIGURES = (
 
 def diagnostics_tables(agg: dict, names: tuple[str, ...]) -> str:
     """Markdown: for each of ``DIAGNOSTIC_FIGURES`` a table of rows × action channels, the
-    mean over the seeds whose record has a diagnosis (listed in the last column); "" when no
-    row has one."""
+    mean over the seeds whose record has a diagnosis (listed in the last column); a figure
+    no diagnosis has (older reports lack the newer ones) is left out, and "" when no row has
+    a diagnosis."""
     present = [n for n in names if agg.get(n, {}).get("diagnostics")]
     if not present:
         return ""
@@ -756,6 +757,8 @@ def diagnostics_tables(agg: dict, names: tuple[str, ...]) -> str:
     for title, figure in DIAGNOSTIC_FIGURES:
         head = "| method | " + " | ".join(f"`{c}`" for c in channels) + " | seeds |"
         lines = [f"{title[0].upper()}{title[1:]}.", "", head, "|" + "---|" * (head.count("|") - 1)]
+        if all(figure(d) is None for name in present for d in agg[name]["diagnostics"]):
+            continue
         for name in present:
             per_seed = [figure(d) for d in agg[name]["diagnostics"]]
             cells = []

@@ -317,7 +317,7 @@ def test_diagnostics_tables_average_each_channel_over_the_seeds_that_have_one(mo
                _record("flow-10", 42, [0.0] * 4)]
     agg = pt.aggregate(records, "gpu")
     text = pt.diagnostics_tables(agg, pt.MAIN_ROWS)
-    amplitude, nearest, effect = text.split("\n\n")[1::2]
+    amplitude, nearest, effect = text.split("\n\n")[1::2]  # no report has the gradient share: left out
     assert "| DriftingVLA (PDTD) | 0.30 | 1.00 | 42,43 |" in amplitude and "flow" not in amplitude
     assert "| DriftingVLA (PDTD) | 0.50 | — | 42,43 |" in nearest  # a zero denominator is undefined
     assert "| DriftingVLA (PDTD) | 0.50 | — | 42,43 |" in effect
