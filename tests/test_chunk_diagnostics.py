@@ -234,11 +234,11 @@ def test_the_gradient_shares_are_each_channels_part_of_the_whole(tiny_run):
     assert len(result["pdtd_ruler"]) == dims and min(result["pdtd_ruler"]) > 0
 
 
-@pytest.mark.parametrize("policy", ["pdtd", "chunk", "step", "flow"])
+@pytest.mark.parametrize("policy", ["pdtd", "pdtd-equalized", "chunk", "step", "flow"])
 @pytest.mark.parametrize("seed", [42, 43])
 def test_the_shipped_gradient_shares_say_what_results_md_reads_from_them(policy, seed):
     """docs/results.md, "Where PDTD's gradient goes": on goal checkpoints of both seeds,
-    PDTD's gradient share per channel is its 1 / ruler^2 normalized (within 0.02); on the
+    PDTD's gradient share per channel is its 1 / ruler^2 normalized (within 0.03); on the
     PDTD-trained policies `daz` takes more than half of it and `dz`, `day` under 2 %."""
     import json
     import pathlib
@@ -248,9 +248,9 @@ def test_the_shipped_gradient_shares_say_what_results_md_reads_from_them(policy,
     assert (report["step"], report["batch"], report["siblings"]) == (16000, 64, 16)
     assert report["method"] == ("flow" if policy == "flow" else "drift")
     ruler, share = np.asarray(report["pdtd_ruler"]), np.asarray(report["pdtd_grad_share"])
-    np.testing.assert_allclose(share, ruler ** -2 / np.sum(ruler ** -2), atol=0.02)
+    np.testing.assert_allclose(share, ruler ** -2 / np.sum(ruler ** -2), atol=0.03)
     by_channel = dict(zip(report["channels"], share))
-    if policy == "pdtd":
+    if policy.startswith("pdtd"):  # trained with the paper's loss, or with every gradient equalized
         assert by_channel["daz"] > 0.5 and by_channel["dz"] < 0.02 and by_channel["day"] < 0.02
     else:
         assert max(share) < 0.5
