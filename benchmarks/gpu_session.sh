@@ -29,8 +29,9 @@
 # 0, none; else `paper_table.py --deadline-s`, which cuts the running cell furthest from
 # done when the cells together would end past it, so the others do: set it to the device
 # time left at the first call less ~120 s, for the machine's start and the last watch).
-# `$LOG/DONE` appears when all is finished. A `watch` with BUDGET unset reads the budget the session was started with
-# ($LOG/budget), so later calls need not repeat it; so does a `cut CELLS SEEDS`, which asks
+# `$LOG/DONE` appears when all is finished. A `watch` with BUDGET unset reads the budget the
+# session was started with ($LOG/budget), so later calls need not repeat it; so does a
+# `cut CELLS SEEDS`, which asks
 # the running grid to kill those cells (or not start them) and go on with the rest: killing
 # a cell's process by a pattern of its name also kills the grid, whose command line names
 # every cell (session 36 lost its results that way).

@@ -753,12 +753,12 @@ def diagnostics_tables(agg: dict, names: tuple[str, ...]) -> str:
         return ""
     by_name = rows_by_name()
     channels = agg[present[0]]["diagnostics"][0]["channels"]
+    head = "| method | " + " | ".join(f"`{c}`" for c in channels) + " | seeds |"
     out = []
     for title, figure in DIAGNOSTIC_FIGURES:
-        head = "| method | " + " | ".join(f"`{c}`" for c in channels) + " | seeds |"
-        lines = [f"{title[0].upper()}{title[1:]}.", "", head, "|" + "---|" * (head.count("|") - 1)]
         if all(figure(d) is None for name in present for d in agg[name]["diagnostics"]):
             continue
+        lines = [f"{title[0].upper()}{title[1:]}.", "", head, "|" + "---|" * (head.count("|") - 1)]
         for name in present:
             per_seed = [figure(d) for d in agg[name]["diagnostics"]]
             cells = []

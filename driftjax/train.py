@@ -471,7 +471,7 @@ def build_training(config, model_config, mesh) -> TrainingParts:
         geometry=config.drift.geometry,
         num_siblings=config.drift.num_siblings,
         temperatures=tuple(config.drift.temperatures),
-        equalize_gradient=bool(config.drift.get("equalize_gradient", False)),
+        equalize_gradient=config.drift.equalize_gradient,
         freeze_backbone=config.train.freeze_backbone,
     )
     train_step = make_train_step(loss_fn, tx, schedule, config.train.ema_decay)
