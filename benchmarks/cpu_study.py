@@ -1,6 +1,6 @@
 """The CPU learning study's tables over training seeds, from its learning-curve files.
 
-Each policy of the study (docs/results.md, "CPU learning study") was trained once per seed
+Each policy of the study (docs/cpu_studies.md, "CPU learning study") was trained once per seed
 and evaluated on the same 100 episodes of its suite by `benchmarks/learning_curve.py`,
 which wrote one JSON per run. There are four studies of every policy below: `spatial`
 (sessions 4-8), `object` (sessions 9 and 10), `goal` (sessions 11 and 12) and `spatial16k`

@@ -1,6 +1,6 @@
 """Does a drifting geometry keep a generator's spread when it cannot see the condition?
 
-A controlled test of the collapse seen in the CPU learning study (docs/results.md): PDTD's
+A controlled test of the collapse seen in the CPU learning study (docs/cpu_studies.md): PDTD's
 siblings form a tight cluster on some action channels. Here there is no network and no
 simulator, only the objective. Each condition's demonstrated chunk is (H, D) with channel
 d's trajectory ``a + b * t_h`` (a, b ~ N(0, 1), t in [-1, 1]), exactly zero with probability

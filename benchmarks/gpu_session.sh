@@ -16,7 +16,7 @@
 #     evaluations: with NOISE0=1 (the default) flow's final checkpoint evaluated
 #     deterministically (`--noise-scale 0`, at 10, 5 and 1 steps) on the cell's episodes,
 #     which on the CPU and in the session-35 GPU pilot lifted flow-10 far above its sampled
-#     score (docs/results.md, "Sampling temperature and steps"); with CURVE=1 its learning
+#     score (docs/cpu_studies.md, "Sampling temperature and steps"); with CURVE=1 its learning
 #     curves (at each of $CURVE_K Euler steps) on its checkpoints kept every 2000 steps
 #     (every cell of the session keeps those then: ~0.9 GB each at `small`; none of them
 #     comes back, their figures do). (Every trained cell records the chunk diagnostics of

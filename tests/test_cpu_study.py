@@ -49,7 +49,7 @@ def test_two_proportion_z():
 @pytest.mark.parametrize("name", sorted(cs.STUDIES))
 def test_the_shipped_study_reads_whole(name):
     """Every policy of each shipped study (docs/results/cpu_learning_<suite>) has all three
-    training seeds of 100 episodes at its step, so the tables in docs/results.md can be rebuilt."""
+    training seeds of 100 episodes at its step, so the tables in docs/cpu_studies.md can be rebuilt."""
     folder, policies = cs.STUDIES[name]
     study = cs.read_study(folder, policies)
     for policy in policies:
