@@ -500,6 +500,15 @@ def _tail(path: pathlib.Path, n: int = 15) -> str:
         return ""
 
 
+def plan_line(budget: str, wanted: int, already: int, to_run: int, jobs: int, results_path) -> str:
+    """The grid's opening line. ``to_run`` counts the parents it trains again for post-training
+    cells whose parent checkpoint is not on this machine, so it can exceed ``wanted - already``."""
+    parents = to_run - (wanted - already)
+    again = f" ({parents} of them a parent trained again for its post-training cells)" if parents else ""
+    return (f"paper grid, budget {budget!r}: {wanted} cells wanted, {already} already in {results_path}, "
+            f"{to_run} to run{again}, {jobs} at a time")
+
+
 def run_grid(args) -> int:
     results_path = pathlib.Path(args.results)
     runs_dir = pathlib.Path(args.runs_dir).resolve()
@@ -510,6 +519,7 @@ def run_grid(args) -> int:
 
     done = done_cells(read_results(results_path), budget, DEMONSTRATOR_VERSION)
     todo = [(c, s) for c, s in wanted if (c, s) not in done]
+    already = len(wanted) - len(todo)
     # A child cell needs its parent's checkpoint on this machine: retrain the parent (as a
     # repeat run, recorded but not used by the tables) if it was recorded elsewhere.
     for c, s in list(todo):
@@ -520,8 +530,7 @@ def run_grid(args) -> int:
             todo.insert(0, (parent, s))
     # Parents first (others wait on them), then by seed, so a partial run completes seeds.
     todo.sort(key=lambda cs: (cs[1], CELLS[cs[0]].parent is not None))
-    print(f"paper grid, budget {budget!r}: {len(wanted)} cells wanted, {len(wanted) - len(todo)} already in "
-          f"{results_path}, {len(todo)} to run, {args.jobs} at a time", flush=True)
+    print(plan_line(budget, len(wanted), already, len(todo), args.jobs, results_path), flush=True)
     if not todo:
         return 0
     t_start = time.time()

@@ -300,6 +300,15 @@ def test_a_cut_request_stops_one_cell_and_the_grid_goes_on(tmp_path, monkeypatch
     assert not stale.exists()
 
 
+def test_the_plan_line_counts_a_retrained_parent_apart_from_the_cells_wanted():
+    """Asked for post-training cells whose flow parent is not on this machine, the grid trains
+    the parent again: the opening line once said "-1 already in" for that."""
+    line = pt.plan_line("cpu", wanted=4, already=0, to_run=5, jobs=2, results_path="g.jsonl")
+    assert line == ("paper grid, budget 'cpu': 4 cells wanted, 0 already in g.jsonl, 5 to run (1 of them a parent "
+                    "trained again for its post-training cells), 2 at a time")
+    assert "parent" not in pt.plan_line("cpu", wanted=4, already=1, to_run=3, jobs=1, results_path="g.jsonl")
+
+
 def test_a_gpu_session_cut_names_its_cells_and_seeds(tmp_path):
     out = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_session.sh"), "cut", "drift-chunk"],
                          capture_output=True, text=True, env={**os.environ, "LOG": str(tmp_path)})
