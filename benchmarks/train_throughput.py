@@ -83,8 +83,9 @@ def synthetic_batch(model_config, batch_size: int, seed: int = 0) -> dict:
 
 
 def training_config(preset: str, *, method: str, siblings: int, batch: int, dtype: str, remat: bool = True,
-                    min_shard_size: int | None = None, extra: tuple[str, ...] = ()):
-    """The LIBERO recipe's config (configs/libero.py) with the preset, objective, G, batch."""
+                    image_size: int = 0, min_shard_size: int | None = None, extra: tuple[str, ...] = ()):
+    """The LIBERO recipe's config (configs/libero.py) with the preset, objective, G, batch,
+    and camera size in pixels (0: the preset's own)."""
     from driftjax import configlib, train
 
     args = [
@@ -98,6 +99,8 @@ def training_config(preset: str, *, method: str, siblings: int, batch: int, dtyp
         f"--config.train.batch_size={batch}",
         *extra,
     ]
+    if image_size:
+        args.append(f"--config.model.image_size={image_size}")
     if min_shard_size is not None:
         args.append(f"--config.train.min_shard_size={min_shard_size}")
     config, _ = configlib.parse_config_args(args)
@@ -313,7 +316,8 @@ def measure(spec: dict, result: dict) -> dict:
     from driftjax import models, sharding, train
 
     config, model_config = training_config(spec["preset"], method=spec["method"], siblings=spec["siblings"],
-                                           batch=spec["batch"], dtype=spec["dtype"], remat=spec["remat"])
+                                           batch=spec["batch"], dtype=spec["dtype"], remat=spec["remat"],
+                                           image_size=spec.get("image_size", 0))
     device = jax.local_devices()[0]
     mesh = sharding.make_mesh(1, devices=[device])
     with allow_one_sibling(spec["siblings"] if spec["method"] == "drift" else 2):
@@ -411,6 +415,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=32, help="batch size (conditions) per step")
     ap.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
     ap.add_argument("--no-remat", action="store_true", help="disable layer rematerialization")
+    ap.add_argument("--image-size", type=int, default=0,
+                    help="camera size in pixels (0: the preset's; the paper grid's budgets train at 64)")
     ap.add_argument("--steps", type=int, default=10, help="timed steps per configuration")
     ap.add_argument("--warmup", type=int, default=2, help="untimed steps after the compile")
     ap.add_argument("--quick", action="store_true", help="CPU smoke test: tiny, float32, batch 4, G 1,2,8, 2 steps")
@@ -430,21 +436,29 @@ def main(argv=None) -> int:
         ap.error("--siblings must be positive")
     if args.batch < 1 or args.steps < 1:
         ap.error("--batch and --steps must be positive")
+    if args.image_size < 0:
+        ap.error("--image-size must be positive (or 0 for the preset's own)")
+    settings = {"dtype": args.dtype, "remat": not args.no_remat, "image_size": args.image_size,
+                "steps": args.steps, "warmup": args.warmup}
 
     path = os.path.join(out, "train_throughput.json")
     results = None
     if os.path.exists(path) and not args.fresh:
         with open(path) as f:
             results = json.load(f)
+        # A file measured under other settings would have its configurations skipped as
+        # done and its figures passed off as this run's.
+        theirs = {k: results["settings"].get(k, 0 if k == "image_size" else None) for k in settings}
+        if theirs != settings:
+            ap.error(f"{path} was measured with {theirs}, not {settings}: pass another --out, or --fresh")
         print(f"continuing {path}: {len(results['runs'])} configurations already measured")
     if results is None:
         results = {"benchmark": "train_throughput", "environment": environment(),
-                   "settings": {"dtype": args.dtype, "remat": not args.no_remat, "batch": args.batch,
-                                "steps": args.steps, "warmup": args.warmup, "base_config": "configs/libero.py"},
+                   "settings": {**settings, "batch": args.batch, "base_config": "configs/libero.py"},
                    "paper": {"g2_to_g8_time": 0.0378, "g2_to_g8_memory": 0.0954}, "runs": [], "notes": []}
     env = results["environment"]
     print(f"device={env.get('device')} backend={env.get('backend')} jax={env.get('jax')} dtype={args.dtype} "
-          f"batch={args.batch}", flush=True)
+          f"batch={args.batch} remat={not args.no_remat} image_size={args.image_size or 'preset'}", flush=True)
     done = {_key(r) for r in results["runs"] if r.get("status") in ("ok", "oom")}
 
     batch_of = {p: args.batch for p in presets}  # halved on OOM for the big preset
@@ -453,7 +467,8 @@ def main(argv=None) -> int:
         leads = i == 0 or todo[i - 1][0] != preset  # the preset's first configuration picks its batch
         while True:
             spec = {"preset": preset, "method": method, "siblings": g, "batch": batch_of[preset],
-                    "dtype": args.dtype, "remat": not args.no_remat, "steps": args.steps, "warmup": args.warmup}
+                    "dtype": args.dtype, "remat": not args.no_remat, "image_size": args.image_size,
+                    "steps": args.steps, "warmup": args.warmup}
             if _key(spec) in done:
                 prev = next(r for r in results["runs"] if _key(r) == _key(spec) and r["status"] in ("ok", "oom"))
                 if prev["status"] == "oom" and spec["batch"] > 1 and leads:
