@@ -50,6 +50,7 @@ from train_throughput import (  # noqa: E402  (shared benchmark helpers, same fo
     compiled_memory,
     device_memory,
     environment,
+    refuse_other_settings,
     run_child,
     state_bytes_per_device,
     synthetic_batch,
@@ -303,9 +304,8 @@ def main(argv=None) -> int:
     if os.path.exists(path) and not args.fresh:
         with open(path) as f:
             previous = json.load(f)
-        if previous.get("settings", {}).get("preset") != args.preset or previous["settings"].get("dtype") != args.dtype \
-                or previous["settings"].get("per_device_batch") != args.per_device_batch:
-            ap.error(f"{path} holds another setting ({previous.get('settings')}); use --fresh or another --out")
+        refuse_other_settings(ap, path, previous.get("settings", {}),
+                              {"preset": args.preset, "dtype": args.dtype, "per_device_batch": args.per_device_batch})
     results = {"benchmark": "fit_check" if args.fit_check else "scaling", "environment": env,
                "settings": {"preset": args.preset, "dtype": args.dtype, "siblings": args.siblings,
                             "per_device_batch": args.per_device_batch, "min_shard_size": args.min_shard_size,

@@ -251,6 +251,17 @@ def add_sweep_args(ap: argparse.ArgumentParser, what: str) -> None:
     ap.add_argument("--child", help=argparse.SUPPRESS)
 
 
+def refuse_other_settings(ap: argparse.ArgumentParser, path: str, recorded: dict, wanted: dict,
+                          assumed: dict | None = None) -> None:
+    """Stops the sweep (``ap.error``) when the results file ``path`` was measured under other
+    ``wanted`` settings than this run's: continuing it would skip its configurations as done
+    and report their figures as this run's. ``assumed`` gives the value of a setting that
+    files written before it existed lack."""
+    theirs = {k: {**(assumed or {}), **recorded}.get(k) for k in wanted}
+    if theirs != wanted:
+        ap.error(f"{path} was measured with {theirs}, not {wanted}: pass another --out, or --fresh")
+
+
 def child_main(spec_json: str, body) -> int:
     """Child side: ``body(spec, result) -> dict`` fills ``result`` as it goes; OOM and other
     errors become results (with what was measured before them), not crashes."""
@@ -446,11 +457,8 @@ def main(argv=None) -> int:
     if os.path.exists(path) and not args.fresh:
         with open(path) as f:
             results = json.load(f)
-        # A file measured under other settings would have its configurations skipped as
-        # done and its figures passed off as this run's.
-        theirs = {k: results["settings"].get(k, 0 if k == "image_size" else None) for k in settings}
-        if theirs != settings:
-            ap.error(f"{path} was measured with {theirs}, not {settings}: pass another --out, or --fresh")
+        # Files from before --image-size were measured at the preset's own camera size.
+        refuse_other_settings(ap, path, results["settings"], settings, assumed={"image_size": 0})
         print(f"continuing {path}: {len(results['runs'])} configurations already measured")
     if results is None:
         results = {"benchmark": "train_throughput", "environment": environment(),
@@ -466,9 +474,7 @@ def main(argv=None) -> int:
     for i, (preset, method, g) in enumerate(todo):
         leads = i == 0 or todo[i - 1][0] != preset  # the preset's first configuration picks its batch
         while True:
-            spec = {"preset": preset, "method": method, "siblings": g, "batch": batch_of[preset],
-                    "dtype": args.dtype, "remat": not args.no_remat, "image_size": args.image_size,
-                    "steps": args.steps, "warmup": args.warmup}
+            spec = {"preset": preset, "method": method, "siblings": g, "batch": batch_of[preset], **settings}
             if _key(spec) in done:
                 prev = next(r for r in results["runs"] if _key(r) == _key(spec) and r["status"] in ("ok", "oom"))
                 if prev["status"] == "oom" and spec["batch"] > 1 and leads:

@@ -38,3 +38,16 @@ def test_a_file_of_the_same_settings_is_continued(tmp_path, monkeypatch, capsys)
     assert "continuing" in capsys.readouterr().out
     runs = json.loads((tmp_path / "train_throughput.json").read_text())["runs"]
     assert [(r["preset"], r["siblings"], r["image_size"]) for r in runs] == [("small", 2, 0)]
+
+
+def test_the_scaling_sweep_refuses_a_file_of_another_preset_dtype_or_batch(tmp_path, monkeypatch):
+    """benchmarks/scaling.py continues its file under the same rule (the shared helper)."""
+    scaling = load_benchmark("scaling")
+    measured = {"settings": {"preset": "pi05", "dtype": "bfloat16", "per_device_batch": 4}, "runs": [], "notes": []}
+    (tmp_path / "scaling.json").write_text(json.dumps(measured))
+    monkeypatch.setattr(scaling, "environment", lambda: {"backend": "cpu", "device_count": 1})
+    monkeypatch.setattr(scaling, "run_child", lambda *a, **k: pytest.fail("measured despite the mismatch"))
+    for other in (["--preset", "small"], ["--dtype", "float32"], ["--per-device-batch", "2"]):
+        with pytest.raises(SystemExit):
+            scaling.main(["--out", str(tmp_path), *other])
+    assert json.loads((tmp_path / "scaling.json").read_text()) == measured
