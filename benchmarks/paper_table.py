@@ -339,6 +339,41 @@ def cell_diagnostics(run: pathlib.Path, budget: str, num_steps: int | None) -> d
     return report
 
 
+def row_evaluation(budget: str, config, row: Row, seed: int) -> dict:
+    """The evaluator's arguments for a cell's row (episodes, suites, sampler steps), shared
+    by the cell's evaluation and by the compile that warms it (`child_warm_eval`)."""
+    return {"suites": budget_suites(budget), "episodes_per_task": BUDGETS[budget]["episodes_per_task"],
+            "replan_steps": config.eval.replan_steps, "num_steps": row.num_steps, "seed": seed}
+
+
+def child_precompile(budget: str, cell: str, seed: int, runs_dir: pathlib.Path) -> None:
+    """Compiles a cell's train step into the persistent cache from shapes alone (no data
+    needed), so the cell, started later on this machine, skips that compile."""
+    from driftjax.train import precompile
+
+    seconds = precompile(cell_config(budget, cell, seed, runs_dir))
+    print(f"compiled {cell}'s train step in {seconds:.0f} s", flush=True)
+
+
+def child_warm_eval(budget: str, cell: str, seed: int, runs_dir: pathlib.Path) -> None:
+    """Compiles a training cell's evaluation rollouts (every row's) into the persistent cache
+    from its newest checkpoint: the programs take the params as an argument, so the final
+    checkpoint's evaluation, later in the cell's own process, finds them there."""
+    from driftjax import evaluate
+    from driftjax.compile_cache import enable_compilation_cache
+    from driftjax.runtime import load_policy
+
+    enable_compilation_cache()
+    config = cell_config(budget, cell, seed, runs_dir)
+    policy = load_policy(config.run_dir)
+    for row in CELLS[cell].rows:
+        t0 = time.time()
+        kwargs = row_evaluation(budget, config, row, seed)
+        n = evaluate.compile_evaluation(policy, **kwargs)
+        print(f"compiled {row.name}'s {n} suite rollouts (from step {policy.step}) in {time.time() - t0:.0f} s",
+              flush=True)
+
+
 def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_json: pathlib.Path,
                videos: int = 0, keep_every: int = 0) -> None:
     """Trains one cell, evaluates its rows (``videos`` GIFs per suite of the first row, in
@@ -372,9 +407,8 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
     for row in CELLS[cell].rows:
         t1 = time.time()
         report = evaluate.evaluate_run(
-            config.run_dir if CELLS[cell].trains else None, suites=budget_suites(budget),
-            episodes_per_task=BUDGETS[budget]["episodes_per_task"], replan_steps=config.eval.replan_steps,
-            num_steps=row.num_steps, use_ema=True, seed=seed, videos=videos if row is CELLS[cell].rows[0] else 0,
+            config.run_dir if CELLS[cell].trains else None, **row_evaluation(budget, config, row, seed),
+            use_ema=True, videos=videos if row is CELLS[cell].rows[0] else 0,
             random_actions=not CELLS[cell].trains, out_dir=pathlib.Path(config.run_dir) / "eval",
         )
         eval_s = time.time() - t1
@@ -427,6 +461,78 @@ def _spawn(args_list: list[str], log: pathlib.Path, env: dict) -> subprocess.Pop
     log.parent.mkdir(parents=True, exist_ok=True)
     return subprocess.Popen([sys.executable, __file__, *args_list], stdout=log.open("w"), stderr=subprocess.STDOUT,
                             env=env, cwd=ROOT)
+
+
+class CompileAhead:
+    """Compiles, each in a process of its own and into the persistent cache, what the cells
+    would otherwise compile on the card's time (docs/results.md, "Running the GPU grid"):
+
+    * the train steps of cells still waiting (`child_precompile`, from shapes alone, so
+      during the demo dataset's generation too), ``slots`` at a time, one per cell name
+      (the seed does not change the program);
+    * the evaluation rollouts of each running cell (`child_warm_eval`), from its first
+      checkpoint, while it trains on.
+
+    Nothing waits on them: a cell that starts before its compile is done compiles for
+    itself, and a compile that fails costs nothing but its log. They get the cells' memory
+    fraction (the evaluation's chunk size follows it) but allocate as they go, beside the
+    cells' preallocated pools.
+    """
+
+    def __init__(self, budget: str, runs_dir: pathlib.Path, env: dict, slots: int, t_start: float):
+        self.budget, self.runs_dir, self.slots, self.t_start = budget, runs_dir, slots, t_start
+        self.env = {**env, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+        self.procs: dict[tuple[str, str, int], tuple[subprocess.Popen, pathlib.Path, float]] = {}
+        self.started: set[tuple[str, str]] = set()  # (kind, cell) for steps, (kind, cell-seed) for evals
+
+    def _say(self, what: str) -> None:
+        print(f"[{time.time() - self.t_start:5.0f}s] {what}", flush=True)
+
+    def _start(self, kind: str, cell: str, seed: int) -> None:
+        log = self.runs_dir / "logs" / f"{self.budget}-{cell}-s{seed}-{kind}.log"
+        proc = _spawn([f"_{kind.replace('-', '_')}", "--budget", self.budget, "--cell", cell, "--seed", str(seed),
+                       "--runs-dir", str(self.runs_dir)], log, self.env)
+        self.procs[(kind, cell, seed)] = (proc, log, time.time())
+
+    def poll(self, waiting: list[tuple[str, int]], running: list[Job]) -> None:
+        """Reaps finished compiles and starts the next: ``waiting`` cells in launch order,
+        ``running`` the cells training or evaluating now."""
+        for (kind, cell, seed), (proc, log, t0) in list(self.procs.items()):
+            if (rc := proc.poll()) is not None:
+                del self.procs[(kind, cell, seed)]
+                what = "train step" if kind == "precompile" else "evaluation"
+                outcome = f"in {time.time() - t0:.0f} s" if rc == 0 else f"FAILED (rc {rc}; it compiles in the cell; {log})"
+                self._say(f"compiled {cell} s{seed}'s {what} ahead {outcome}")
+        busy = sum(kind == "precompile" for kind, _, _ in self.procs)
+        for c, s in waiting:
+            if busy >= self.slots:
+                break
+            if (("precompile", c) in self.started or not CELLS[c].trains
+                    or is_trained(run_dir(self.runs_dir, self.budget, c, s), self.budget)):
+                continue
+            self.started.add(("precompile", c))
+            self._start("precompile", c, s)
+            busy += 1
+        for job in running:
+            rd = run_dir(self.runs_dir, self.budget, job.cell, job.seed)
+            key = ("warm-eval", f"{job.cell}-s{job.seed}")
+            if (key in self.started or not CELLS[job.cell].trains or latest_step(rd) is None
+                    or is_trained(rd, self.budget)):
+                continue
+            self.started.add(key)
+            self._start("warm-eval", job.cell, job.seed)
+
+    def cancel(self, cell: str, seed: int) -> None:
+        """Stops a cut cell's evaluation compile (a train step's may serve another seed)."""
+        if (entry := self.procs.pop(("warm-eval", cell, seed), None)) is not None:
+            entry[0].kill()
+            entry[0].wait()
+
+    def close(self) -> None:
+        for proc, _, _ in self.procs.values():
+            proc.kill()
+            proc.wait()
+        self.procs.clear()
 
 
 def cut_request(runs_dir: pathlib.Path, budget: str, cell: str, seed: int) -> pathlib.Path:
@@ -535,13 +641,30 @@ def run_grid(args) -> int:
         return 0
     t_start = time.time()
     env = _child_env(args.jobs)
-    logs = runs_dir / "logs"
 
+    ahead = CompileAhead(budget, runs_dir, env, args.jobs, t_start) if args.compile_ahead else None
+    try:
+        return _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahead)
+    finally:
+        if ahead is not None:
+            ahead.close()
+
+
+def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahead) -> int:
+    """`run_grid`'s loop: the demo dataset, then the cells, ``args.jobs`` at a time."""
+    budget = args.budget
+    logs = runs_dir / "logs"
+    for c, s in todo:  # a request left by an earlier run is not this run's (one made from here on is)
+        cut_request(runs_dir, budget, c, s).unlink(missing_ok=True)
     if any(CELLS[c].trains for c, _ in todo):  # the random floor alone needs no demos (~4 min on a GPU)
         data_log = logs / f"data-{budget}.log"
         print(f"[{0:5.0f}s] demo dataset {data_dir(runs_dir, budget)} (log {data_log})", flush=True)
         proc = _spawn(["_data", "--budget", budget, "--runs-dir", str(runs_dir)], data_log, env)
-        if proc.wait() != 0:
+        while proc.poll() is None:
+            if ahead is not None:
+                ahead.poll(todo, [])
+            time.sleep(2)
+        if proc.returncode != 0:
             print(f"dataset generation failed:\n{_tail(data_log)}", file=sys.stderr)
             return 1
         print(f"[{time.time() - t_start:5.0f}s] dataset ready", flush=True)
@@ -550,13 +673,13 @@ def run_grid(args) -> int:
     finished: set[tuple[str, int]] = set()
     failed: set[tuple[str, int]] = set()
     estimate = args.cell_estimate_s
-    for c, s in todo:  # a request left by an earlier run is not this run's
-        cut_request(runs_dir, budget, c, s).unlink(missing_ok=True)
 
     def stop(job: Job, what: str) -> None:
         """Kills a running cell, unrecorded; its checkpoints stay for the next run to resume."""
         job.proc.kill()
         job.proc.wait()
+        if ahead is not None:
+            ahead.cancel(job.cell, job.seed)
         running.remove(job)
         failed.add((job.cell, job.seed))
         print(f"[{time.time() - t_start:5.0f}s] {what} (not recorded; the next run on this machine resumes it from "
@@ -641,6 +764,8 @@ def run_grid(args) -> int:
                       time.time(), out_json, log)
             running.append(job)
             print(f"[{time.time() - t_start:5.0f}s] started {c} s{s} (log {log})", flush=True)
+        if ahead is not None:
+            ahead.poll(todo, running)
         if todo and not running and all(
                 CELLS[c].parent and not is_trained(run_dir(runs_dir, budget, CELLS[c].parent, s), budget) for c, s in todo):
             for c, s in todo:
@@ -884,6 +1009,9 @@ def main(argv=None) -> int:
     r.add_argument("--video-cells", default="drift-pdtd,flow", help="cells whose evaluation writes --videos")
     r.add_argument("--cell-estimate-s", type=float, default=0.0,
                    help="expected seconds per cell before one has finished (then the slowest seen)")
+    r.add_argument("--no-compile-ahead", dest="compile_ahead", action="store_false",
+                   help="do not compile the cells' train steps and evaluations ahead in processes of their own "
+                        "(beside the dataset's generation and the trainings)")
     r.add_argument("--keep-every", type=int, default=0,
                    help="also keep every Nth step's checkpoint (for benchmarks/learning_curve.py; "
                         "~0.9 GB each at `small`)")
@@ -904,6 +1032,12 @@ def main(argv=None) -> int:
     d = sub.add_parser("_data")
     d.add_argument("--budget", required=True)
     d.add_argument("--runs-dir", required=True)
+    for name in ("_precompile", "_warm_eval"):
+        w = sub.add_parser(name)
+        w.add_argument("--budget", required=True)
+        w.add_argument("--cell", required=True)
+        w.add_argument("--seed", type=int, required=True)
+        w.add_argument("--runs-dir", required=True)
     c = sub.add_parser("_cell")
     c.add_argument("--budget", required=True)
     c.add_argument("--cell", required=True)
@@ -923,6 +1057,10 @@ def main(argv=None) -> int:
         return request_cut(args)
     if args.command == "_data":
         child_data(args.budget, pathlib.Path(args.runs_dir))
+        return 0
+    if args.command in ("_precompile", "_warm_eval"):
+        child = child_precompile if args.command == "_precompile" else child_warm_eval
+        child(args.budget, args.cell, args.seed, pathlib.Path(args.runs_dir))
         return 0
     child_cell(args.budget, args.cell, args.seed, pathlib.Path(args.runs_dir), pathlib.Path(args.out_json),
                videos=args.videos, keep_every=args.keep_every)

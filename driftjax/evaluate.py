@@ -443,6 +443,59 @@ def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: in
     return paths
 
 
+def suite_names(suites) -> tuple[str, ...]:
+    """"all" (or None) or a comma-separated list -> suite names, checked against ``SUITES``."""
+    names = SUITES if suites in ("all", None) else tuple(s.strip() for s in str(suites).split(","))
+    for n in names:
+        if n not in SUITES:
+            raise ValueError(f"unknown suite {n!r}; choose from {SUITES} or 'all'")
+    return names
+
+
+def suite_rollouts(policy, names, *, image_size: int, expert: bool, random_actions: bool, replan_steps: int,
+                   num_steps: int | None, noise_scale: float, episodes_per_task: int, chunk_size: int | None) -> list:
+    """(name, suite, rollout policy, environments per compiled rollout) per suite name: what
+    `evaluate_run` evaluates and `compile_evaluation` compiles. ``policy``: a `LoadedPolicy`,
+    or None for the expert or random actions."""
+    from driftjax.envs import make_suite  # noqa: PLC0415
+
+    built = []
+    for name in names:
+        suite = make_suite(name, image_size=image_size)
+        if expert:
+            rpolicy = expert_policy(suite)
+        elif random_actions:
+            rpolicy = random_policy(replan_steps)
+        else:
+            rpolicy = vla_policy(policy, suite, replan_steps=replan_steps, num_steps=num_steps,
+                                 noise_scale=noise_scale)
+        chunk = chunk_size or default_chunk_size(len(suite.tasks) * episodes_per_task,
+                                                 None if policy is None else policy.model_config)
+        built.append((name, suite, rpolicy, chunk))
+    return built
+
+
+def compile_evaluation(policy, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None, seed=0,
+                       chunk_size=None, noise_scale=1.0) -> int:
+    """Compiles the MJX rollouts that `evaluate_run` would run for a trained policy with the
+    same arguments, into the persistent compilation cache, without running an episode;
+    returns how many compiled.
+
+    The rollouts take the params as an argument, so any checkpoint of a run compiles the
+    programs its final checkpoint's evaluation runs: a grid compiles them from a cell's first
+    checkpoint, in another process while the training goes on, and the evaluation then
+    finds them in the cache (~90-140 s of compile for `small` on four suites). The cache must
+    be on (`driftjax.compile_cache.enable_compilation_cache`), else nothing is kept.
+    ``policy``: a `LoadedPolicy`. ``seed`` only picks episodes' values, not the programs.
+    """
+    built = suite_rollouts(policy, suite_names(suites), image_size=policy.model_config.image_size, expert=False,
+                           random_actions=False, replan_steps=replan_steps, num_steps=num_steps,
+                           noise_scale=noise_scale, episodes_per_task=episodes_per_task, chunk_size=chunk_size)
+    compiled = compile_rollouts([(b[1], b[2]) for b in built], episodes_per_task=episodes_per_task, seed=seed,
+                                chunk_sizes=[b[3] for b in built])
+    return sum(c is not None for c in compiled)
+
+
 def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None,
                  use_ema=True, seed=0, videos=0, chunk_size=None, expert=False, out_dir=None,
                  backend=None, random_actions=False, policy=None, noise_scale=1.0) -> dict:
@@ -457,15 +510,10 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         raise ValueError("noise_scale applies to a trained policy, not to the expert or random actions")
     from tqdm import tqdm  # noqa: PLC0415
 
-    from driftjax.envs import make_suite  # noqa: PLC0415
-
     backend = backend or ("c" if jax.devices()[0].platform == "cpu" else "mjx")
     if backend not in ("mjx", "c"):
         raise ValueError(f"backend must be 'mjx' or 'c', got {backend!r}")
-    names = SUITES if suites in ("all", None) else tuple(s.strip() for s in str(suites).split(","))
-    for n in names:
-        if n not in SUITES:
-            raise ValueError(f"unknown suite {n!r}; choose from {SUITES} or 'all'")
+    names = suite_names(suites)
     if expert or random_actions:
         policy = None
     elif policy is None:
@@ -482,19 +530,9 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         image_size = 64  # cameras are rendered but not looked at
     default_out = "eval_expert" if expert else "eval_random" if random_actions else "eval"
     out_dir = pathlib.Path(out_dir or (pathlib.Path(run_dir) / "eval" if run_dir else default_out))
-    built = []
-    for name in names:
-        suite = make_suite(name, image_size=image_size)
-        if expert:
-            rpolicy = expert_policy(suite)
-        elif random_actions:
-            rpolicy = random_policy(replan_steps)
-        else:
-            rpolicy = vla_policy(policy, suite, replan_steps=replan_steps, num_steps=num_steps,
-                                 noise_scale=noise_scale)
-        chunk = chunk_size or default_chunk_size(len(suite.tasks) * episodes_per_task,
-                                                 None if policy is None else policy.model_config)
-        built.append((name, suite, rpolicy, chunk))
+    built = suite_rollouts(policy, names, image_size=image_size, expert=expert, random_actions=random_actions,
+                           replan_steps=replan_steps, num_steps=num_steps, noise_scale=noise_scale,
+                           episodes_per_task=episodes_per_task, chunk_size=chunk_size)
     compiled = [None] * len(built)
     if backend == "mjx" and len(built) > 1:
         t0 = time.perf_counter()

@@ -493,6 +493,47 @@ def build_training(config, model_config, mesh) -> TrainingParts:
     return TrainingParts(abstract_state, state_sh, init_state, step_fn, all_finite)
 
 
+def abstract_batch(model_config, batch_size: int, mesh, tokenizer=None) -> dict:
+    """The train step's global batch as ShapeDtypeStructs (with its sharding), made the way
+    `train` makes a real one (`inputs.model_batch` of a loader batch), so a step compiled
+    for it is the very program `train` runs. Shapes: obs images (B, num_cameras, S, S, 3)
+    float32, tokens (B, max_token_len); actions (B, H, action_dim); B = ``batch_size``."""
+    b, h, s, cams, dim = (batch_size, model_config.action_horizon, model_config.image_size,
+                          model_config.num_cameras, model_config.action_dim)
+    loader_batch = {  # the loader's layout (docs/data.md); only shapes and dtypes matter
+        "images": np.zeros((b, cams, s, s, 3), np.uint8), "image_mask": np.ones((b, cams), bool),
+        "state": np.zeros((b, dim), np.float32), "state_mask": np.zeros((b, dim), bool),
+        "actions": np.zeros((b, h, dim), np.float32), "dim_mask": np.ones((b, dim), bool),
+        "step_mask": np.ones((b, h), bool), "prompt": [""] * b,
+    }
+    batch = inputs.model_batch(loader_batch, model_config, tokenizer)
+    batch_sh = sharding.batch_sharding(mesh)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=batch_sh), batch)
+
+
+def precompile(config: ml_collections.ConfigDict) -> float:
+    """Compiles a config's train step from shapes alone, into the persistent compilation
+    cache (turned on here if it is not), and returns the seconds it took.
+
+    Needs no data and no checkpoint, so it can run beside the demo dataset's generation: a
+    later `train(config)` on this machine then finds its step in the cache instead of
+    compiling it (~85 s for `small` on an H100). Raises `TrainingError` for a config
+    `train` would refuse.
+    """
+    enable_compilation_cache()
+    validate(config)
+    model_config = model_config_from(config)
+    mesh = sharding.make_mesh(config.train.fsdp)
+    if config.train.batch_size % mesh.size:
+        raise TrainingError(f"train.batch_size={config.train.batch_size} must divide over {mesh.size} devices")
+    tokenizer = models.tokenizer.get_tokenizer(config.data.tokenizer, config.data.tokenizer_path or None)
+    parts = build_training(config, model_config, mesh)
+    t0 = time.perf_counter()
+    parts.step_fn.lower(parts.abstract_state, abstract_batch(model_config, config.train.batch_size, mesh,
+                                                             tokenizer)).compile()
+    return time.perf_counter() - t0
+
+
 def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     """Runs (or resumes) a training run; returns a summary dict (final step, metrics, run_dir)."""
     validate(config)
