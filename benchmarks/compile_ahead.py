@@ -93,8 +93,9 @@ def run_phase(args, name: str, cache: str, env_extra: dict | None = None) -> dic
     result = json.loads(next(line for line in out.stdout.splitlines() if line.startswith("RESULT "))[7:])
     result["process_s"] = time.perf_counter() - t0
     result["cache_hits"] = sorted(set(HIT.findall(out.stderr)))
-    if first := re.search(r"first step \(compile included\) in (\d+) s", out.stdout):
-        result["first_step_s"] = int(first.group(1))
+    if first := re.search(r"first step \(compile included\) in (\d+) s(, its program from the persistent cache)?",
+                          out.stdout):
+        result["first_step_s"], result["first_step_from_cache"] = int(first.group(1)), bool(first.group(2))
     print(f"{name}: {json.dumps({k: round(v, 1) if isinstance(v, float) else v for k, v in result.items()})}",
           flush=True)
     return result

@@ -11,7 +11,9 @@
 # What it runs, in order, with every program given an equal slice of the card's memory:
 #   * the GPU tests (tests marked `gpu`), beside the demo dataset's generation;
 #   * `paper_table.py run` for $CELLS x $SEEDS at $BUDGET, $JOBS at a time, no deadline,
-#     appending to $LOG/paper_grid.jsonl (copy it into docs/results/paper_grid.jsonl);
+#     appending to $LOG/paper_grid.jsonl (copy it into docs/results/paper_grid.jsonl); it
+#     compiles the cells' train steps ahead beside the dataset's generation, and each cell's
+#     evaluation from its first checkpoint while it trains (`CompileAhead` there);
 #   * when $CELLS has flow, as soon as flow is trained and beside the other cells'
 #     evaluations: with NOISE0=1 (the default) flow's final checkpoint evaluated
 #     deterministically (`--noise-scale 0`, at 10, 5 and 1 steps) on the cell's episodes,

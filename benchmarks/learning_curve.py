@@ -76,7 +76,7 @@ def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes
     "episodes", "rate", "ci95"}}, "overall": {...}, "seconds"}]}``.
     """
     run_dir = pathlib.Path(run_dir)
-    backend = backend or ("c" if jax.devices()[0].platform == "cpu" else "mjx")
+    backend = backend or evaluate.default_backend()
     names = evaluate.SUITES if suites == "all" else tuple(s.strip() for s in suites.split(","))
     for n in names:
         if n not in evaluate.SUITES:

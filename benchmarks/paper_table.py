@@ -355,6 +355,9 @@ def child_precompile(budget: str, cell: str, seed: int, runs_dir: pathlib.Path) 
     print(f"compiled {cell}'s train step in {seconds:.0f} s", flush=True)
 
 
+NOTHING_TO_COMPILE = 3  # `child_warm_eval`'s exit status where evaluations do not run on MJX
+
+
 def child_warm_eval(budget: str, cell: str, seed: int, runs_dir: pathlib.Path) -> None:
     """Compiles a training cell's evaluation rollouts (every row's) into the persistent cache
     from its newest checkpoint: the programs take the params as an argument, so the final
@@ -363,6 +366,9 @@ def child_warm_eval(budget: str, cell: str, seed: int, runs_dir: pathlib.Path) -
     from driftjax.compile_cache import enable_compilation_cache
     from driftjax.runtime import load_policy
 
+    if evaluate.default_backend() != "mjx":
+        print("evaluations run on MuJoCo C here, not MJX: nothing to compile ahead", flush=True)
+        raise SystemExit(NOTHING_TO_COMPILE)
     enable_compilation_cache()
     config = cell_config(budget, cell, seed, runs_dir)
     policy = load_policy(config.run_dir)
@@ -484,6 +490,7 @@ class CompileAhead:
         self.env = {**env, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
         self.procs: dict[tuple[str, str, int], tuple[subprocess.Popen, pathlib.Path, float]] = {}
         self.started: set[tuple[str, str]] = set()  # (kind, cell) for steps, (kind, cell-seed) for evals
+        self.evaluations_on_mjx = True  # until a compile says they run on MuJoCo C (a CPU)
 
     def _say(self, what: str) -> None:
         print(f"[{time.time() - self.t_start:5.0f}s] {what}", flush=True)
@@ -500,6 +507,10 @@ class CompileAhead:
         for (kind, cell, seed), (proc, log, t0) in list(self.procs.items()):
             if (rc := proc.poll()) is not None:
                 del self.procs[(kind, cell, seed)]
+                if rc == NOTHING_TO_COMPILE and kind == "warm-eval":
+                    self.evaluations_on_mjx = False
+                    self._say("evaluations run on MuJoCo C on this machine: none is compiled ahead")
+                    continue
                 what = "train step" if kind == "precompile" else "evaluation"
                 outcome = f"in {time.time() - t0:.0f} s" if rc == 0 else f"FAILED (rc {rc}; it compiles in the cell; {log})"
                 self._say(f"compiled {cell} s{seed}'s {what} ahead {outcome}")
@@ -513,7 +524,7 @@ class CompileAhead:
             self.started.add(("precompile", c))
             self._start("precompile", c, s)
             busy += 1
-        for job in running:
+        for job in running if self.evaluations_on_mjx else ():
             rd = run_dir(self.runs_dir, self.budget, job.cell, job.seed)
             key = ("warm-eval", f"{job.cell}-s{job.seed}")
             if (key in self.started or not CELLS[job.cell].trains or latest_step(rd) is None

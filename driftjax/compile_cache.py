@@ -27,6 +27,25 @@ def enable_compilation_cache(path: str | None = None) -> str:
     return path
 
 
+_CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+_cache_hits = 0
+
+
+def _count_cache_hits(event: str, *args, **kwargs) -> None:
+    global _cache_hits
+    if event == _CACHE_HIT_EVENT:
+        _cache_hits += 1
+
+
+jax.monitoring.register_event_listener(_count_cache_hits)
+
+
+def persistent_cache_hits() -> int:
+    """Programs this process has loaded from the persistent cache so far, instead of
+    compiling them (take the difference around a call to see whether it compiled)."""
+    return _cache_hits
+
+
 def compile_in_parallel(jobs, *, max_workers: int | None = None) -> list:
     """Compiles several jitted programs side by side; returns their executables.
 

@@ -443,6 +443,12 @@ def write_videos(suite, rpolicy: RolloutPolicy, out_dir: pathlib.Path, count: in
     return paths
 
 
+def default_backend() -> str:
+    """The physics `evaluate_run` uses unless told: MuJoCo C ("c") on a CPU, where MJX is
+    impractically slow, else "mjx"."""
+    return "c" if jax.devices()[0].platform == "cpu" else "mjx"
+
+
 def suite_names(suites) -> tuple[str, ...]:
     """"all" (or None) or a comma-separated list -> suite names, checked against ``SUITES``."""
     names = SUITES if suites in ("all", None) else tuple(s.strip() for s in str(suites).split(","))
@@ -510,7 +516,7 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
         raise ValueError("noise_scale applies to a trained policy, not to the expert or random actions")
     from tqdm import tqdm  # noqa: PLC0415
 
-    backend = backend or ("c" if jax.devices()[0].platform == "cpu" else "mjx")
+    backend = backend or default_backend()
     if backend not in ("mjx", "c"):
         raise ValueError(f"backend must be 'mjx' or 'c', got {backend!r}")
     names = suite_names(suites)

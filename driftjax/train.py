@@ -26,7 +26,7 @@ import optax
 
 from driftjax import checkpoint as ckpt_lib
 from driftjax import configlib, inputs, models, objectives, sharding
-from driftjax.compile_cache import enable_compilation_cache
+from driftjax.compile_cache import enable_compilation_cache, persistent_cache_hits
 from driftjax.data import DataLoader, LeRobotDataset, NormStats, save_norm_stats
 from driftjax.data.lerobot import source_of
 
@@ -644,10 +644,12 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
         for step in range(start_step, total):
             batch = inputs.model_batch(next(iterator), model_config, tokenizer)
             batch = sharding.global_batch_from_local(batch, mesh)
+            hits = persistent_cache_hits()
             state, metrics = step_fn(state, batch)
             if step == start_step and is_main:
                 jax.block_until_ready(metrics["loss"])  # once: the first step includes the compile
-                print(f"first step (compile included) in {time.perf_counter() - t_last:.0f} s", flush=True)
+                cached = ", its program from the persistent cache" if persistent_cache_hits() > hits else ""
+                print(f"first step (compile included) in {time.perf_counter() - t_last:.0f} s{cached}", flush=True)
             pending.append((step + 1, metrics["loss"]))
             steps_since += 1
             done = step + 1

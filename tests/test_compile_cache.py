@@ -29,3 +29,27 @@ def test_call_compiled_falls_back_to_the_jitted_function():
         out = call_compiled(compiled, fn, jnp.ones(5))
     np.testing.assert_allclose(np.asarray(out), 2.0)
     assert out.shape == (5,)
+
+
+def test_programs_compiled_ahead_are_the_ones_a_cell_runs(tmp_path):
+    """benchmarks/compile_ahead.py --quick, on a fresh cache: the train step that
+    `train.precompile` compiles from shapes alone is the one `train` then loads instead of
+    compiling (both JAX's log and `persistent_cache_hits` say so), and the rollouts that
+    `evaluate.compile_evaluation` compiles from a checkpoint are found again in a process
+    with other allocator settings."""
+    import json
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "compile_ahead.py"), "--quick", "--out",
+                          str(tmp_path)], cwd=root, capture_output=True, text=True, timeout=1200, env=env)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    report = json.loads((tmp_path / "compile_ahead.json").read_text())
+    assert report["precompile"]["cache_hits"] == []  # the cache was fresh: the precompile compiled
+    assert report["train_step_from_cache"] and report["train"]["first_step_from_cache"]
+    assert report["warm_eval"]["programs"] == 1 and "jit_rollout" not in report["warm_eval"]["cache_hits"]
+    assert report["eval_from_cache"]

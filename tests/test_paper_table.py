@@ -390,7 +390,56 @@ def test_the_grid_cuts_the_cell_that_would_keep_the_other_past_the_deadline(tmp_
     monkeypatch.setattr(pt, "_spawn", fake_spawn)
     # together: 10,000 steps at 200 steps/s + 1 s = 51 s > 30; seed 42's 1000 alone: 6 s
     rc = pt.main(["run", "--budget", "cpu", "--cells", "fake-train", "--seeds", "42,43", "--results", str(results),
-                  "--runs-dir", str(runs), "--jobs", "2", "--deadline-s", "30", "--eval-estimate-s", "1"])
+                  "--runs-dir", str(runs), "--jobs", "2", "--deadline-s", "30", "--eval-estimate-s", "1",
+                  "--no-compile-ahead"])
     out = capsys.readouterr().out
     assert rc == 1 and "cut fake-train s43 (9000 steps left)" in out and "cut fake-train s42" not in out, out
     assert [json.loads(line)["seed"] for line in results.read_text().splitlines()] == [42]
+
+
+def test_the_grid_compiles_train_steps_and_evaluations_ahead(tmp_path, monkeypatch, capsys):
+    """While the demo dataset is generated, the waiting cells' train steps compile in
+    processes of their own (one per cell name, `--jobs` at a time); each training cell's
+    evaluation compiles from its first checkpoint; a failed compile is reported and costs
+    nothing else; once one says evaluations run on MuJoCo C, none is compiled again."""
+    import time
+
+    results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
+    for name in ("fake-a", "fake-b"):
+        monkeypatch.setitem(pt.CELLS, name, dataclasses.replace(pt.CELLS["random"], trains=True))
+    monkeypatch.setattr(pt, "data_dir", lambda *a: tmp_path / "no-data")
+    spawned, alive = [], []
+
+    def fake_spawn(args_list, log, env):
+        kind, opts = args_list[0], dict(zip(args_list[1::2], args_list[2::2]))
+        log.parent.mkdir(parents=True, exist_ok=True)
+        if kind == "_data":
+            return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(4)"])
+        spawned.append((kind, opts["--cell"], int(opts["--seed"])))
+        if kind == "_precompile":
+            assert env["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+            assert not any(p.poll() is None for p in alive), "more precompiles at once than --jobs"
+            proc = subprocess.Popen([sys.executable, "-c", f"import time; time.sleep(1); raise SystemExit({int(opts['--cell'] == 'fake-b')})"])
+            alive.append(proc)
+            return proc
+        if kind == "_warm_eval":
+            warm_evals = sum(k == "_warm_eval" for k, _, _ in spawned)
+            return subprocess.Popen([sys.executable, "-c", f"raise SystemExit({0 if warm_evals == 1 else pt.NOTHING_TO_COMPILE})"])
+        (pt.run_dir(runs.resolve(), "cpu", opts["--cell"], int(opts["--seed"])) / "checkpoints" / "10").mkdir(parents=True)
+        record = _record("random", int(opts["--seed"]), [0.0] * 4, budget="cpu", cell=opts["--cell"])
+        script = f"import time, pathlib; time.sleep(3); pathlib.Path({opts['--out-json']!r}).write_text({json.dumps([record])!r})"
+        return subprocess.Popen([sys.executable, "-c", script])
+
+    monkeypatch.setattr(pt, "_spawn", fake_spawn)
+    rc = pt.main(["run", "--budget", "cpu", "--cells", "fake-a,fake-b", "--seeds", "42,43", "--results", str(results),
+                  "--runs-dir", str(runs), "--jobs", "1"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    precompiles = [(c, s) for k, c, s in spawned if k == "_precompile"]
+    assert precompiles == [("fake-a", 42), ("fake-b", 42)]  # both during the dataset's 4 s, one at a time
+    assert spawned.index(("_precompile", "fake-b", 42)) < spawned.index(("_cell", "fake-a", 42))
+    assert [(c, s) for k, c, s in spawned if k == "_warm_eval"] == [("fake-a", 42), ("fake-b", 42)]
+    assert "compiled fake-a s42's train step ahead in" in out and "compiled fake-b s42's train step ahead FAILED" in out
+    assert "compiled fake-a s42's evaluation ahead in" in out
+    assert "evaluations run on MuJoCo C on this machine: none is compiled ahead" in out
+    assert len(results.read_text().splitlines()) == 4  # every cell recorded
