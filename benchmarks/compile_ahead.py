@@ -60,7 +60,7 @@ def phase(args) -> None:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     logging.getLogger("jax._src.compiler").setLevel(logging.DEBUG)  # logs each persistent-cache hit
     from driftjax import evaluate, train  # noqa: PLC0415
-    from driftjax.compile_cache import enable_compilation_cache  # noqa: PLC0415
+    from driftjax.compile_cache import enable_compilation_cache, persistent_cache_hits  # noqa: PLC0415
     from driftjax.runtime import load_policy  # noqa: PLC0415
 
     import paper_table  # noqa: PLC0415
@@ -78,6 +78,7 @@ def phase(args) -> None:
         kwargs = paper_table.row_evaluation(args.budget, config, row, 0)
         result = {"programs": evaluate.compile_evaluation(load_policy(args.run), **kwargs)}
     result["seconds"] = time.perf_counter() - t0
+    result["programs_from_cache"] = persistent_cache_hits()
     print("RESULT " + json.dumps(result), flush=True)
 
 
@@ -92,7 +93,7 @@ def run_phase(args, name: str, cache: str, env_extra: dict | None = None) -> dic
         raise SystemExit(f"phase {name} failed (rc {out.returncode}):\n{out.stderr[-3000:]}")
     result = json.loads(next(line for line in out.stdout.splitlines() if line.startswith("RESULT "))[7:])
     result["process_s"] = time.perf_counter() - t0
-    result["cache_hits"] = sorted(set(HIT.findall(out.stderr)))
+    result["cache_hits"] = HIT.findall(out.stderr)  # one name per program loaded (four suites: four)
     if first := re.search(r"first step \(compile included\) in (\d+) s(, its program from the persistent cache)?",
                           out.stdout):
         result["first_step_s"], result["first_step_from_cache"] = int(first.group(1)), bool(first.group(2))
@@ -149,7 +150,7 @@ def main(argv=None) -> int:
     if args.eval:
         measure("warm_eval", "warm_eval", on_demand)
         measure("eval", "eval", mem)
-        report["eval_from_cache"] = "jit_rollout" in report["eval"]["cache_hits"]
+        report["eval_from_cache"] = report["eval"]["cache_hits"].count("jit_rollout") == report["eval"]["programs"]
     (out / "compile_ahead.json").write_text(json.dumps(report, indent=2))
     print(f"train step: cold compile {report['precompile']['compile_s']:.0f} s, first step after it "
           f"{report['train'].get('first_step_s')} s (from the cache: {report['train_step_from_cache']})")

@@ -568,20 +568,25 @@ def request_cut(args) -> int:
 _STEP_LINE = re.compile(r"^step (\d+)/(\d+) .* ([0-9.]+) steps/s$", re.MULTILINE)
 
 
+RATE_WINDOW = 8  # progress intervals averaged: 2000 steps at gpu-pilot, one checkpoint save among them
+
+
 def training_progress(log: pathlib.Path) -> tuple[int, int, float] | None:
-    """(step, total steps, steps/s) of the newest progress line of a cell's training log
-    (driftjax.train prints one every `log_every` steps); None before the second line, since
-    the first one's rate includes the train step's compile."""
+    """(step, total steps, steps/s) of a cell's training log (driftjax.train prints a line
+    every `log_every` steps): the newest step, and the rate over the last ``RATE_WINDOW``
+    intervals (their steps over their time, so a checkpoint's save is counted once in its
+    window instead of being taken for the card's speed: session 38 cut a cell 4 s short of
+    the deadline's margin on the one interval that held a save). None before the second
+    line, since the first one's rate includes the train step's compile."""
     try:
-        with log.open("rb") as f:
-            f.seek(max(0, log.stat().st_size - 8192))
-            lines = _STEP_LINE.findall(f.read().decode(errors="replace"))
+        lines = _STEP_LINE.findall(log.read_text(errors="replace"))  # a cell's log is a few kB while it trains
     except OSError:
         return None
     if len(lines) < 2:
         return None
-    step, total, rate = lines[-1]
-    return int(step), int(total), float(rate)
+    step, total, _ = lines[-1]
+    rates = [float(r) for _, _, r in lines[1:][-RATE_WINDOW:]]
+    return int(step), int(total), len(rates) / sum(1 / max(r, 1e-9) for r in rates)
 
 
 def cuts_for_deadline(progress: list[tuple[int, float, float] | None], time_left: float) -> list[int]:

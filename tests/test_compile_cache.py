@@ -52,4 +52,5 @@ def test_programs_compiled_ahead_are_the_ones_a_cell_runs(tmp_path):
     assert report["precompile"]["cache_hits"] == []  # the cache was fresh: the precompile compiled
     assert report["train_step_from_cache"] and report["train"]["first_step_from_cache"]
     assert report["warm_eval"]["programs"] == 1 and "jit_rollout" not in report["warm_eval"]["cache_hits"]
-    assert report["eval_from_cache"]
+    assert report["eval_from_cache"] and report["eval"]["cache_hits"] == ["jit_rollout"]
+    assert report["eval"]["programs_from_cache"] >= 1 and report["warm_eval"]["programs_from_cache"] == 0

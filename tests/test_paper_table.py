@@ -342,13 +342,23 @@ def test_diagnostics_tables_average_each_channel_over_the_seeds_that_have_one(mo
     assert "chunk diagnostics of run failed (RuntimeError: no dataset here)" in capsys.readouterr().out
 
 
-def test_training_progress_reads_the_newest_rate_after_the_compile(tmp_path):
+def test_training_progress_averages_the_newest_rates_after_the_compile(tmp_path):
     log = tmp_path / "cell.log"
     assert pt.training_progress(log) is None  # not written yet
     log.write_text("first step (compile included) in 85 s\nstep 250/16000 loss 7.0 lr 2.49e-04 2.47 steps/s\n")
     assert pt.training_progress(log) is None  # that rate includes the compile
     log.write_text(log.read_text() + "step 500/16000 loss 6.79 lr 3.00e-04 16.26 steps/s\neval: ...\n")
     assert pt.training_progress(log) == (500, 16000, 16.26)
+    # session 38: two cells at 16.8 steps/s, one interval slowed by the step-2000 checkpoint;
+    # the rate is the window's steps over its time, not the newest interval's
+    rates = [16.8] * 6 + [14.9]
+    log.write_text("".join(f"step {250 * (i + 2)}/16000 loss 6.9 lr 3e-04 {r} steps/s\n" for i, r in enumerate([2.47] + rates)))
+    step, total, rate = pt.training_progress(log)
+    assert (step, total) == (250 * 9, 16000) and rate == pytest.approx(7 / sum(1 / r for r in rates))
+    assert 16.4 < rate < 16.6  # the newest interval alone said 14.9
+    log.write_text(log.read_text() + "".join(f"step {2500 + 250 * i}/16000 loss 6.9 lr 3e-04 30.0 steps/s\n"
+                                             for i in range(pt.RATE_WINDOW)))
+    assert pt.training_progress(log)[2] == pytest.approx(30.0)  # only the newest intervals count
 
 
 @pytest.mark.parametrize("progress, time_left, cuts", [
