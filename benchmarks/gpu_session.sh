@@ -5,7 +5,7 @@
 # no cell has to resume (a resume repeats the ~2-minute train-step compile):
 #
 #   setsid nohup bash benchmarks/gpu_session.sh > /dev/null 2>&1 < /dev/null &
-#   bash benchmarks/gpu_session.sh watch 480   # wait <= 480 s, print progress, pack into $OUT
+#   bash benchmarks/gpu_session.sh watch 480   # wait <= 480 s (less when a cell is recorded), print progress, pack into $OUT
 #   bash benchmarks/gpu_session.sh cut drift-chunk 42   # cut cells of the running grid (resumable)
 #
 # What it runs, in order, with every program given an equal slice of the card's memory:
@@ -50,7 +50,11 @@ mkdir -p "$LOG"
 if [ "${1:-}" = watch ]; then
   echo "watch: budget $BUDGET, log $LOG"
   end=$((SECONDS + ${2:-480}))
-  while [ $SECONDS -lt $end ] && [ ! -f "$LOG/DONE" ]; do sleep 10; done
+  # Back as soon as a cell is recorded, so its record reaches the caller even if the machine
+  # is taken back during the next call (session 38 lost a cell that way, mid-watch).
+  records() { cat "$LOG/paper_grid.jsonl" 2>/dev/null | wc -l; }
+  seen=$(records)
+  while [ $SECONDS -lt $end ] && [ ! -f "$LOG/DONE" ] && [ "$(records)" -le "$seen" ]; do sleep 10; done
   cat "$LOG/card.txt" "$LOG/session.log" 2>/dev/null
   for f in "$LOG"/*.log runs/paper/logs/"$BUDGET"-*.log; do
     [ -f "$f" ] && { echo "== $f"; grep -v -i "warp\|cuda_timer" "$f" | tail -8; }

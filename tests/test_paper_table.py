@@ -453,3 +453,26 @@ def test_the_grid_compiles_train_steps_and_evaluations_ahead(tmp_path, monkeypat
     assert "compiled fake-a s42's evaluation ahead in" in out
     assert "evaluations run on MuJoCo C on this machine: none is compiled ahead" in out
     assert len(results.read_text().splitlines()) == 4  # every cell recorded
+
+
+def test_a_gpu_session_watch_returns_once_a_cell_is_recorded(tmp_path):
+    """Session 38's machine was taken back during a 540-s watch and the cell that finished
+    in it never came back: a watch now returns as soon as a record is appended."""
+    import threading
+    import time
+
+    log = tmp_path / "session"
+    log.mkdir()
+    (log / "paper_grid.jsonl").write_text('{"cell": "earlier"}\n')  # already there: not a new record
+    env = {**{k: v for k, v in os.environ.items() if k not in ("BUDGET", "OUT")}, "LOG": str(log)}
+
+    def append_later():
+        time.sleep(3)
+        with (log / "paper_grid.jsonl").open("a") as f:
+            f.write('{"cell": "new"}\n')
+
+    threading.Thread(target=append_later).start()
+    t0 = time.time()
+    subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_session.sh"), "watch", "300"], capture_output=True,
+                   check=True, env=env, timeout=120)
+    assert 3 <= time.time() - t0 < 60
