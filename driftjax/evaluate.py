@@ -490,8 +490,9 @@ def compile_evaluation(policy, *, suites="all", episodes_per_task=50, replan_ste
     The rollouts take the params as an argument, so any checkpoint of a run compiles the
     programs its final checkpoint's evaluation runs: a grid compiles them from a cell's first
     checkpoint, in another process while the training goes on, and the evaluation then
-    finds them in the cache (~90-140 s of compile for `small` on four suites). The cache must
-    be on (`driftjax.compile_cache.enable_compilation_cache`), else nothing is kept.
+    finds them in the cache (`small` on four suites, an H100: 97 s instead of 135 s; loading
+    a program still traces it, which is most of the rest). The cache must be on
+    (`driftjax.compile_cache.enable_compilation_cache`), else nothing is kept.
     ``policy``: a `LoadedPolicy`. ``seed`` only picks episodes' values, not the programs.
     """
     built = suite_rollouts(policy, suite_names(suites), image_size=policy.model_config.image_size, expert=False,

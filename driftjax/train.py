@@ -493,6 +493,14 @@ def build_training(config, model_config, mesh) -> TrainingParts:
     return TrainingParts(abstract_state, state_sh, init_state, step_fn, all_finite)
 
 
+def training_mesh(config):
+    """The (data, fsdp) mesh over every device, checked against the global batch size."""
+    mesh = sharding.make_mesh(config.train.fsdp)
+    if config.train.batch_size % mesh.size:
+        raise TrainingError(f"train.batch_size={config.train.batch_size} must divide over {mesh.size} devices")
+    return mesh
+
+
 def abstract_batch(model_config, batch_size: int, mesh, tokenizer=None) -> dict:
     """The train step's global batch as ShapeDtypeStructs (with its sharding), made the way
     `train` makes a real one (`inputs.model_batch` of a loader batch), so a step compiled
@@ -517,15 +525,14 @@ def precompile(config: ml_collections.ConfigDict) -> float:
 
     Needs no data and no checkpoint, so it can run beside the demo dataset's generation: a
     later `train(config)` on this machine then finds its step in the cache instead of
-    compiling it (~85 s for `small` on an H100). Raises `TrainingError` for a config
-    `train` would refuse.
+    compiling it (`small` at 64 px on an H100: 54 s cold, then a 3-s first step;
+    benchmarks/compile_ahead.py). The program holds the step count (the learning-rate
+    schedule), not the seed. Raises `TrainingError` for a config `train` would refuse.
     """
     enable_compilation_cache()
     validate(config)
     model_config = model_config_from(config)
-    mesh = sharding.make_mesh(config.train.fsdp)
-    if config.train.batch_size % mesh.size:
-        raise TrainingError(f"train.batch_size={config.train.batch_size} must divide over {mesh.size} devices")
+    mesh = training_mesh(config)
     tokenizer = models.tokenizer.get_tokenizer(config.data.tokenizer, config.data.tokenizer_path or None)
     parts = build_training(config, model_config, mesh)
     t0 = time.perf_counter()
@@ -552,9 +559,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     model_config = model_config_from(config)
     config_json = ckpt_lib.config_to_json(config)
-    mesh = sharding.make_mesh(config.train.fsdp)
-    if config.train.batch_size % mesh.size:
-        raise TrainingError(f"train.batch_size={config.train.batch_size} must divide over {mesh.size} devices")
+    mesh = training_mesh(config)
 
     meta = None
     if latest is not None:
