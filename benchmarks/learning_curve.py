@@ -77,10 +77,10 @@ def learning_curve(run_dir, *, steps: str = "all", suites: str = "all", episodes
     """
     run_dir = pathlib.Path(run_dir)
     backend = backend or evaluate.default_backend()
-    names = evaluate.SUITES if suites == "all" else tuple(s.strip() for s in suites.split(","))
-    for n in names:
-        if n not in evaluate.SUITES:
-            raise SystemExit(f"unknown suite {n!r}; choose from {evaluate.SUITES} or 'all'")
+    try:
+        names = evaluate.suite_names(suites)
+    except ValueError as err:  # a script's bad argument: the message, not a traceback
+        raise SystemExit(str(err)) from None
     step_list = checkpoint_steps(run_dir, steps)
 
     first = load_policy(run_dir, step=step_list[0], use_ema=use_ema)

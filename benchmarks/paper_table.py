@@ -489,7 +489,8 @@ class CompileAhead:
         self.budget, self.runs_dir, self.slots, self.t_start = budget, runs_dir, slots, t_start
         self.env = {**env, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
         self.procs: dict[tuple[str, str, int], tuple[subprocess.Popen, pathlib.Path, float]] = {}
-        self.started: set[tuple[str, str]] = set()  # (kind, cell) for steps, (kind, cell-seed) for evals
+        self.steps_started: set[str] = set()  # cell names: the seed does not change the program
+        self.evals_started: set[tuple[str, int]] = set()  # (cell, seed)
         self.evaluations_on_mjx = True  # until a compile says they run on MuJoCo C (a CPU)
 
     def _say(self, what: str) -> None:
@@ -518,19 +519,18 @@ class CompileAhead:
         for c, s in waiting:
             if busy >= self.slots:
                 break
-            if (("precompile", c) in self.started or not CELLS[c].trains
+            if (c in self.steps_started or not CELLS[c].trains
                     or is_trained(run_dir(self.runs_dir, self.budget, c, s), self.budget)):
                 continue
-            self.started.add(("precompile", c))
+            self.steps_started.add(c)
             self._start("precompile", c, s)
             busy += 1
         for job in running if self.evaluations_on_mjx else ():
             rd = run_dir(self.runs_dir, self.budget, job.cell, job.seed)
-            key = ("warm-eval", f"{job.cell}-s{job.seed}")
-            if (key in self.started or not CELLS[job.cell].trains or latest_step(rd) is None
-                    or is_trained(rd, self.budget)):
+            if ((job.cell, job.seed) in self.evals_started or not CELLS[job.cell].trains
+                    or latest_step(rd) is None or is_trained(rd, self.budget)):
                 continue
-            self.started.add(key)
+            self.evals_started.add((job.cell, job.seed))
             self._start("warm-eval", job.cell, job.seed)
 
     def cancel(self, cell: str, seed: int) -> None:

@@ -633,6 +633,7 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
     last_good = latest
     t_last, steps_since = time.perf_counter(), 0
     iterator = iter(loader)
+    hits_before = persistent_cache_hits()  # the first step's program loaded, not compiled, if this grows
     summary: dict[str, Any] = {"run_dir": str(run_dir), "start_step": start_step}
     last_metrics: dict[str, float] = {}
 
@@ -649,11 +650,10 @@ def train(config: ml_collections.ConfigDict, *, resume: bool = False) -> dict:
         for step in range(start_step, total):
             batch = inputs.model_batch(next(iterator), model_config, tokenizer)
             batch = sharding.global_batch_from_local(batch, mesh)
-            hits = persistent_cache_hits()
             state, metrics = step_fn(state, batch)
             if step == start_step and is_main:
                 jax.block_until_ready(metrics["loss"])  # once: the first step includes the compile
-                cached = ", its program from the persistent cache" if persistent_cache_hits() > hits else ""
+                cached = ", its program from the persistent cache" if persistent_cache_hits() > hits_before else ""
                 print(f"first step (compile included) in {time.perf_counter() - t_last:.0f} s{cached}", flush=True)
             pending.append((step + 1, metrics["loss"]))
             steps_since += 1
