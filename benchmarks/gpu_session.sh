@@ -7,6 +7,7 @@
 #   setsid nohup bash benchmarks/gpu_session.sh > /dev/null 2>&1 < /dev/null &
 #   bash benchmarks/gpu_session.sh watch 480   # wait <= 480 s (less when a cell is recorded), print progress, pack into $OUT
 #   bash benchmarks/gpu_session.sh cut drift-chunk 42   # cut cells of the running grid (resumable)
+#   bash benchmarks/gpu_session.sh deadline 1150        # the running grid's deadline: 1150 s from now
 #
 # What it runs, in order, with every program given an equal slice of the card's memory:
 #   * the GPU tests (tests marked `gpu`), beside the demo dataset's generation;
@@ -30,18 +31,19 @@
 # pytest -k expression), NOISE0 (1), LOG (runs/session), DEADLINE (seconds from the start:
 # 0, none; else `paper_table.py --deadline-s`, which cuts the running cell furthest from
 # done when the cells together would end past it, so the others do: set it to the device
-# time left at the first call less ~120 s, for the machine's start and the last watch).
+# time left at the first call less ~120 s, for the machine's start and the last watch;
+# once a reply gives the device time left, `deadline SECONDS` moves it to that less ~60 s).
 # `$LOG/DONE` appears when all is finished. A `watch` with BUDGET unset reads the budget the
-# session was started with ($LOG/budget), so later calls need not repeat it; so does a
-# `cut CELLS SEEDS`, which asks
-# the running grid to kill those cells (or not start them) and go on with the rest: killing
-# a cell's process by a pattern of its name also kills the grid, whose command line names
-# every cell (session 36 lost its results that way).
+# session was started with ($LOG/budget), so later calls need not repeat it; so do
+# `deadline SECONDS` and `cut CELLS SEEDS`, which asks the running grid to kill those
+# cells (or not start them) and go on with the rest: killing a cell's process by a pattern
+# of its name also kills the grid, whose command line names every cell (session 36 lost
+# its results that way).
 set -u
 cd "$(dirname "$0")/.."
 LOG=${LOG:-runs/session}
 # A watch packs the started session's budget: the one it wrote, unless BUDGET says otherwise.
-[[ ${1:-} == watch || ${1:-} == cut ]] && [ -z "${BUDGET:-}" ] && [ -f "$LOG/budget" ] && BUDGET=$(cat "$LOG/budget")
+[[ ${1:-} == watch || ${1:-} == cut || ${1:-} == deadline ]] && [ -z "${BUDGET:-}" ] && [ -f "$LOG/budget" ] && BUDGET=$(cat "$LOG/budget")
 BUDGET=${BUDGET:-gpu-pilot} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=${JOBS:-2}
 CURVE=${CURVE:-0} CURVE_K=${CURVE_K-10 1} CURVE_STEPS=${CURVE_STEPS:-all} NOISE0=${NOISE0:-1}
 GPU_TESTS=${GPU_TESTS:-1} DEADLINE=${DEADLINE:-0}
@@ -71,6 +73,11 @@ fi
 if [ "${1:-}" = cut ]; then
   [ -n "${2:-}" ] && [ -n "${3:-}" ] || { echo "usage: gpu_session.sh cut CELLS SEEDS (comma-separated)" >&2; exit 2; }
   exec python3 benchmarks/paper_table.py cut --budget "$BUDGET" --cells "$2" --seeds "$3"
+fi
+
+if [ "${1:-}" = deadline ]; then
+  [ -n "${2:-}" ] || { echo "usage: gpu_session.sh deadline SECONDS_FROM_NOW (0: none)" >&2; exit 2; }
+  exec python3 benchmarks/paper_table.py deadline --budget "$BUDGET" --in-s "$2"
 fi
 
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1

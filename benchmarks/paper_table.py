@@ -469,13 +469,29 @@ def _spawn(args_list: list[str], log: pathlib.Path, env: dict) -> subprocess.Pop
                             env=env, cwd=ROOT)
 
 
+def dataset_compiled(data_log: pathlib.Path) -> bool:
+    """Whether the demo dataset's process says its MJX generation rollouts are compiled (the
+    generation that follows runs on the card for ~125 s at `gpu-pilot`, the CPU free).
+    The grid holds the train steps' compiles back until then or until that process ends:
+    session 39 ran two beside the dataset's own compile, which took 167 s instead of
+    100-119, theirs 110 s instead of 54, and the dataset was ready 100 s later than before.
+    (Where no such line comes, generating on MuJoCo C or one suite, they wait for the
+    dataset.)"""
+    from driftjax.train import GENERATION_COMPILED
+
+    try:
+        return GENERATION_COMPILED in data_log.read_text(errors="replace")
+    except OSError:
+        return False
+
+
 class CompileAhead:
     """Compiles, each in a process of its own and into the persistent cache, what the cells
     would otherwise compile on the card's time (docs/results.md, "Running the GPU grid"):
 
     * the train steps of cells still waiting (`child_precompile`, from shapes alone, so
-      during the demo dataset's generation too), ``slots`` at a time, one per cell name
-      (the seed does not change the program);
+      during the demo dataset's generation too, once its own compile is done),
+      ``slots`` at a time, one per cell name (the seed does not change the program);
     * the evaluation rollouts of each running cell (`child_warm_eval`), from its first
       checkpoint, while it trains on.
 
@@ -502,9 +518,10 @@ class CompileAhead:
                        "--runs-dir", str(self.runs_dir)], log, self.env)
         self.procs[(kind, cell, seed)] = (proc, log, time.time())
 
-    def poll(self, waiting: list[tuple[str, int]], running: list[Job]) -> None:
+    def poll(self, waiting: list[tuple[str, int]], running: list[Job], hold_train_steps: bool = False) -> None:
         """Reaps finished compiles and starts the next: ``waiting`` cells in launch order,
-        ``running`` the cells training or evaluating now."""
+        ``running`` the cells training or evaluating now; ``hold_train_steps``: start no
+        train-step compile yet (the dataset's own compile may be running, `dataset_compiled`)."""
         for (kind, cell, seed), (proc, log, t0) in list(self.procs.items()):
             if (rc := proc.poll()) is not None:
                 del self.procs[(kind, cell, seed)]
@@ -516,7 +533,7 @@ class CompileAhead:
                 outcome = f"in {time.time() - t0:.0f} s" if rc == 0 else f"FAILED (rc {rc}; it compiles in the cell; {log})"
                 self._say(f"compiled {cell} s{seed}'s {what} ahead {outcome}")
         busy = sum(kind == "precompile" for kind, _, _ in self.procs)
-        for c, s in waiting:
+        for c, s in () if hold_train_steps else waiting:
             if busy >= self.slots:
                 break
             if (c in self.steps_started or not CELLS[c].trains
@@ -563,6 +580,37 @@ def request_cut(args) -> int:
             path.write_text(f"cut asked for at {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
             print(f"asked the running grid to cut {c} s{s} ({path})", flush=True)
     return 0
+
+
+def deadline_request(runs_dir: pathlib.Path, budget: str) -> pathlib.Path:
+    """The file that moves a running grid's deadline (``paper_table.py deadline``): the new
+    deadline as this machine's clock (seconds since the epoch), 0 for none. A grid's
+    ``--deadline-s`` is set before its machine comes, from a start of unknown length
+    (session 39's took 76 s, session 38's ~265); the session's first reply says how much
+    device time is left, and this lets the next call say so to the grid."""
+    return runs_dir / "logs" / f"{budget}.deadline"
+
+
+def request_deadline(args) -> int:
+    if args.in_s < 0:
+        raise SystemExit(f"--in-s must be >= 0 (0: no deadline), got {args.in_s}")
+    path = deadline_request(pathlib.Path(args.runs_dir).resolve(), args.budget)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    at = time.time() + args.in_s if args.in_s else 0.0
+    path.write_text(f"{at:.3f}\n")
+    when = f"in {args.in_s:.0f} s, at {time.strftime('%H:%M:%S', time.localtime(at))}" if at else "none"
+    print(f"asked the running grid to move its deadline: {when} ({path})", flush=True)
+    return 0
+
+
+def read_deadline(path: pathlib.Path, t_start: float) -> float | None:
+    """A deadline request as seconds from ``t_start`` (0: none), None if there is none or
+    it cannot be read (one being written is read on the next poll)."""
+    try:
+        at = float(path.read_text().strip())
+    except (OSError, ValueError):
+        return None
+    return max(at - t_start, 1e-3) if at else 0.0
 
 
 _STEP_LINE = re.compile(r"^step (\d+)/(\d+) .* ([0-9.]+) steps/s$", re.MULTILINE)
@@ -672,13 +720,25 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
     logs = runs_dir / "logs"
     for c, s in todo:  # a request left by an earlier run is not this run's (one made from here on is)
         cut_request(runs_dir, budget, c, s).unlink(missing_ok=True)
+    moved = deadline_request(runs_dir, budget)
+    moved.unlink(missing_ok=True)
+    deadline_s = args.deadline_s  # seconds from t_start, 0: none; a request moves it
+
+    def follow_deadline() -> None:
+        nonlocal deadline_s
+        if (asked := read_deadline(moved, t_start)) is not None:
+            moved.unlink(missing_ok=True)
+            deadline_s = asked
+            said = f"{asked:.0f} s from the start" if asked else "none"
+            print(f"[{time.time() - t_start:5.0f}s] deadline moved as asked: {said}", flush=True)
     if any(CELLS[c].trains for c, _ in todo):  # the random floor alone needs no demos (~4 min on a GPU)
         data_log = logs / f"data-{budget}.log"
         print(f"[{0:5.0f}s] demo dataset {data_dir(runs_dir, budget)} (log {data_log})", flush=True)
         proc = _spawn(["_data", "--budget", budget, "--runs-dir", str(runs_dir)], data_log, env)
         while proc.poll() is None:
+            follow_deadline()
             if ahead is not None:
-                ahead.poll(todo, [])
+                ahead.poll(todo, [], hold_train_steps=not dataset_compiled(data_log))
             time.sleep(2)
         if proc.returncode != 0:
             print(f"dataset generation failed:\n{_tail(data_log)}", file=sys.stderr)
@@ -702,6 +762,7 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
               "its last checkpoint)", flush=True)
 
     while todo or running:
+        follow_deadline()
         elapsed = time.time() - t_start
         for job in list(running):
             rc = job.proc.poll()
@@ -709,7 +770,7 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
                 stop(job, f"cut {job.cell} s{job.seed} as asked")
                 continue
             if rc is None:
-                if args.deadline_s and elapsed > args.deadline_s:
+                if deadline_s and elapsed > deadline_s:
                     stop(job, f"killed {job.cell} s{job.seed} at the deadline")
                 continue
             running.remove(job)
@@ -728,7 +789,7 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
                 failed.add((job.cell, job.seed))
                 print(f"[{elapsed:5.0f}s] FAILED {job.cell} s{job.seed} (rc {rc}); log {job.log}:\n{_tail(job.log)}",
                       flush=True)
-        if args.deadline_s and len(running) > 1:  # cut what would keep the others from ending in time
+        if deadline_s and len(running) > 1:  # cut what would keep the others from ending in time
             progress = []
             for job in running:
                 tail = args.eval_estimate_s * len(CELLS[job.cell].rows)
@@ -739,9 +800,9 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
                 else:
                     step, total, rate = p
                     progress.append((total - step, rate, tail))
-            for i, job in [(i, running[i]) for i in cuts_for_deadline(progress, args.deadline_s - elapsed)]:
+            for i, job in [(i, running[i]) for i in cuts_for_deadline(progress, deadline_s - elapsed)]:
                 stop(job, f"cut {job.cell} s{job.seed} ({progress[i][0]} steps left): the running cells would not all "
-                          f"end before the deadline ({args.deadline_s:.0f} s), the others go on")
+                          f"end before the deadline ({deadline_s:.0f} s), the others go on")
         # Launch what is ready.
         for c, s in list(todo):
             if len(running) >= args.jobs:
@@ -761,7 +822,7 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
                 if not is_trained(run_dir(runs_dir, budget, parent, s), budget) or any(
                         (j.cell, j.seed) == (parent, s) for j in running):
                     continue
-            if args.deadline_s and time.time() - t_start + estimate > args.deadline_s:
+            if deadline_s and time.time() - t_start + estimate > deadline_s:
                 print(f"[{time.time() - t_start:5.0f}s] not starting {c} s{s}: it would not finish before the "
                       f"deadline ({estimate:.0f} s per cell)", flush=True)
                 todo.remove((c, s))
@@ -1045,6 +1106,10 @@ def main(argv=None) -> int:
     k.add_argument("--cells", required=True, help=f"comma-separated, from {','.join(CELLS)}, or all")
     k.add_argument("--seeds", required=True)
     k.add_argument("--runs-dir", default="runs/paper")
+    m = sub.add_parser("deadline", help="move the deadline of the grid running with this budget and runs dir")
+    m.add_argument("--budget", default="gpu-pilot", choices=sorted(BUDGETS))
+    m.add_argument("--in-s", type=float, required=True, help="seconds from now (0: no deadline)")
+    m.add_argument("--runs-dir", default="runs/paper")
     d = sub.add_parser("_data")
     d.add_argument("--budget", required=True)
     d.add_argument("--runs-dir", required=True)
@@ -1071,6 +1136,8 @@ def main(argv=None) -> int:
         return make_tables(args)
     if args.command == "cut":
         return request_cut(args)
+    if args.command == "deadline":
+        return request_deadline(args)
     if args.command == "_data":
         child_data(args.budget, pathlib.Path(args.runs_dir))
         return 0

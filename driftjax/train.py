@@ -399,6 +399,12 @@ def warn_if_other_demonstrator(path: pathlib.Path) -> str | None:
     return message
 
 
+# What `_generate_demos` prints once the MJX rollouts of several suites are compiled (the
+# generation itself then runs on the accelerator): benchmarks/paper_table.py holds its own
+# compiles back until then, so they do not share the CPU with this one.
+GENERATION_COMPILED = "compiled the generation rollouts"
+
+
 def _generate_demos(config, root: pathlib.Path, suites: tuple, image_size: int, backend: str) -> None:
     """Writes the scripted demonstrations of ``suites`` into one LeRobot dataset at ``root``."""
     from driftjax.data import LeRobotWriter  # noqa: PLC0415
@@ -409,10 +415,11 @@ def _generate_demos(config, root: pathlib.Path, suites: tuple, image_size: int, 
     shared = _SharedWriter(writer)
     compiled = {}
     if backend == "mjx" and len(suites) > 1:
+        print(f"compiling the generation rollouts of {len(suites)} suites side by side ...", flush=True)
         t0 = time.perf_counter()
         compiled = generate.compile_generation(suites, image_size)
-        print(f"compiled the generation rollouts of {len(suites)} suites side by side in "
-              f"{time.perf_counter() - t0:.0f} s", flush=True)
+        print(f"{GENERATION_COMPILED} of {len(suites)} suites side by side in {time.perf_counter() - t0:.0f} s",
+              flush=True)
     for name in suites:
         generate.generate_suite(name, config.data.generate_episodes_per_task, str(root), image_size=image_size,
                                 seed=config.seed, writer_factory=lambda _: shared, backend=backend,

@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 import pathlib
+import re
 import shutil
 import statistics
 import subprocess
@@ -11,6 +12,7 @@ import sys
 
 import pytest
 
+from driftjax.train import GENERATION_COMPILED
 from tests.benchmark_scripts import load_benchmark
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -407,9 +409,73 @@ def test_the_grid_cuts_the_cell_that_would_keep_the_other_past_the_deadline(tmp_
     assert [json.loads(line)["seed"] for line in results.read_text().splitlines()] == [42]
 
 
+def test_a_deadline_request_moves_the_running_grids_deadline(tmp_path, monkeypatch, capsys):
+    """A session's `DEADLINE` is set before its machine comes (session 39's start took 76 s
+    of the ~265 allowed, and the deadline cut a cell both could have finished with):
+    `paper_table.py deadline` sets it later, from the device time the first reply gave. A
+    grid started without one takes it up and cuts by it; a request left by an earlier run
+    is ignored."""
+    results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
+    monkeypatch.setitem(pt.CELLS, "fake-train", dataclasses.replace(pt.CELLS["random"], trains=True))
+    monkeypatch.setattr(pt, "data_dir", lambda *a: tmp_path / "no-data")
+    stale = pt.deadline_request(runs.resolve(), "cpu")
+    stale.parent.mkdir(parents=True)
+    stale.write_text("1.0\n")  # long past: a grid that took it would kill every cell at once
+
+    def fake_spawn(args_list, log, env):
+        if args_list[0] == "_data":
+            return subprocess.Popen([sys.executable, "-c", "pass"])
+        opts = dict(zip(args_list[1::2], args_list[2::2]))
+        seed = int(opts["--seed"])
+        step = {42: 9000, 43: 1000}[seed]
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text(f"step {step - 250}/10000 loss 1 lr 1e-4 100.0 steps/s\nstep {step}/10000 loss 1 lr 1e-4 100.0 steps/s\n")
+        if seed == 43:  # both running: now the deadline comes
+            assert pt.main(["deadline", "--budget", "cpu", "--in-s", "30", "--runs-dir", str(runs)]) == 0
+            return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+        record = _record("random", seed, [0.0] * 4, budget="cpu", cell="fake-train")
+        script = f"import time, pathlib; time.sleep(4); pathlib.Path({opts['--out-json']!r}).write_text({json.dumps([record])!r})"
+        return subprocess.Popen([sys.executable, "-c", script])
+
+    monkeypatch.setattr(pt, "_spawn", fake_spawn)
+    rc = pt.main(["run", "--budget", "cpu", "--cells", "fake-train", "--seeds", "42,43", "--results", str(results),
+                  "--runs-dir", str(runs), "--jobs", "2", "--eval-estimate-s", "1", "--no-compile-ahead"])
+    out = capsys.readouterr().out
+    moved = re.search(r"\[ *(\d+)s\] deadline moved as asked: (\d+) s from the start", out)
+    # 30 s from the request, made between the start and the poll that took it up
+    assert rc == 1 and moved and 29 <= int(moved[2]) <= 31 + int(moved[1]), out
+    assert f"cut fake-train s43 (9000 steps left): the running cells would not all end before the deadline ({moved[2]} s)" in out
+    assert "s42 at the deadline" not in out
+    assert [json.loads(line)["seed"] for line in results.read_text().splitlines()] == [42]
+    assert not pt.deadline_request(runs.resolve(), "cpu").exists()  # taken up
+
+
+def test_read_deadline_gives_seconds_from_the_start_none_or_nothing(tmp_path):
+    path = tmp_path / "cpu.deadline"
+    assert pt.read_deadline(path, 100.0) is None  # no request
+    path.write_text("")  # being written
+    assert pt.read_deadline(path, 100.0) is None
+    path.write_text("250.5\n")
+    assert pt.read_deadline(path, 100.0) == 150.5
+    path.write_text("0\n")
+    assert pt.read_deadline(path, 100.0) == 0.0  # no deadline from now on
+    with pytest.raises(SystemExit, match="--in-s must be >= 0"):
+        pt.main(["deadline", "--budget", "cpu", "--in-s", "-5", "--runs-dir", str(tmp_path)])
+
+
+def test_the_dataset_is_compiled_once_its_process_says_so(tmp_path):
+    log = tmp_path / "data.log"
+    assert not pt.dataset_compiled(log)  # its process has not written a line yet
+    log.write_text(f"dataset x not found: generating ... (mjx physics, 64px) ...\ncompiling the generation rollouts of 4 suites ...\n")
+    assert not pt.dataset_compiled(log)
+    log.write_text(log.read_text() + f"{GENERATION_COMPILED} of 4 suites side by side in 100 s\n")
+    assert pt.dataset_compiled(log)
+
+
 def test_the_grid_compiles_train_steps_and_evaluations_ahead(tmp_path, monkeypatch, capsys):
-    """While the demo dataset is generated, the waiting cells' train steps compile in
-    processes of their own (one per cell name, `--jobs` at a time); each training cell's
+    """While the demo dataset is generated, after its own compile (session 39: the two
+    slowed each other), the waiting cells' train steps compile in processes of their own
+    (one per cell name, `--jobs` at a time); each training cell's
     evaluation compiles from its first checkpoint; a failed compile is reported and costs
     nothing else; once one says evaluations run on MuJoCo C, none is compiled again."""
     import time
@@ -423,11 +489,16 @@ def test_the_grid_compiles_train_steps_and_evaluations_ahead(tmp_path, monkeypat
     def fake_spawn(args_list, log, env):
         kind, opts = args_list[0], dict(zip(args_list[1::2], args_list[2::2]))
         log.parent.mkdir(parents=True, exist_ok=True)
-        if kind == "_data":
-            return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(4)"])
+        if kind == "_data":  # starts (1 s), compiles for 3 s, then generates for 6
+            script = (f"import time; time.sleep(1); log = open({str(log)!r}, 'w', buffering=1)\n"
+                      "log.write('compiling the generation rollouts of 4 suites side by side ...\\n'); time.sleep(3)\n"
+                      f"log.write({GENERATION_COMPILED!r} + ' of 4 suites side by side in 3 s\\n'); time.sleep(6)")
+            return subprocess.Popen([sys.executable, "-c", script])
         spawned.append((kind, opts["--cell"], int(opts["--seed"])))
         if kind == "_precompile":
             assert env["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+            data_log = runs.resolve() / "logs" / "data-cpu.log"
+            assert GENERATION_COMPILED in data_log.read_text(), "a train step compiled beside the dataset's compile"
             assert not any(p.poll() is None for p in alive), "more precompiles at once than --jobs"
             proc = subprocess.Popen([sys.executable, "-c", f"import time; time.sleep(1); raise SystemExit({int(opts['--cell'] == 'fake-b')})"])
             alive.append(proc)
@@ -446,7 +517,7 @@ def test_the_grid_compiles_train_steps_and_evaluations_ahead(tmp_path, monkeypat
     out = capsys.readouterr().out
     assert rc == 0, out
     precompiles = [(c, s) for k, c, s in spawned if k == "_precompile"]
-    assert precompiles == [("fake-a", 42), ("fake-b", 42)]  # both during the dataset's 4 s, one at a time
+    assert precompiles == [("fake-a", 42), ("fake-b", 42)]  # both during the dataset's generation, one at a time
     assert spawned.index(("_precompile", "fake-b", 42)) < spawned.index(("_cell", "fake-a", 42))
     assert [(c, s) for k, c, s in spawned if k == "_warm_eval"] == [("fake-a", 42), ("fake-b", 42)]
     assert "compiled fake-a s42's train step ahead in" in out and "compiled fake-b s42's train step ahead FAILED" in out
