@@ -311,10 +311,13 @@ def test_the_plan_line_counts_a_retrained_parent_apart_from_the_cells_wanted():
     assert "parent" not in pt.plan_line("cpu", wanted=4, already=1, to_run=3, jobs=1, results_path="g.jsonl")
 
 
-def test_a_gpu_session_cut_names_its_cells_and_seeds(tmp_path):
+def test_a_gpu_session_cut_names_its_cells_and_seeds_and_a_deadline_its_seconds(tmp_path):
     out = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_session.sh"), "cut", "drift-chunk"],
                          capture_output=True, text=True, env={**os.environ, "LOG": str(tmp_path)})
     assert out.returncode == 2 and "usage: gpu_session.sh cut CELLS SEEDS" in out.stderr
+    out = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_session.sh"), "deadline"],
+                         capture_output=True, text=True, env={**os.environ, "LOG": str(tmp_path)})
+    assert out.returncode == 2 and "usage: gpu_session.sh deadline SECONDS_FROM_NOW" in out.stderr
 
 
 def test_diagnostics_tables_average_each_channel_over_the_seeds_that_have_one(monkeypatch, capsys):
