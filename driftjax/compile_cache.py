@@ -7,6 +7,7 @@ second run (a resume, an evaluation of the same shapes, the test suite) skip it.
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import os
 import warnings
 
@@ -87,3 +88,84 @@ def call_compiled(compiled, fallback, *args):
             warnings.warn(f"ahead-of-time executable not usable ({err}); compiling on first use", RuntimeWarning,
                           stacklevel=2)
     return fallback(*args)
+
+
+# --------------------------------------------------------------------------------------
+# Programs exported ahead (jax.export): the cache keeps a program's compile, but a process
+# that loads it from there still traces and lowers the Python function first, which for an
+# MJX evaluation rollout is most of its cost (on a GPU, 54-74 s of 4 suites' ~95 s). An
+# exported program is the lowered module itself: a later process deserializes it and goes
+# straight to compiling, which the cache then answers.
+
+
+def source_fingerprint() -> str:
+    """A hash of driftjax's own source files: a program exported by other code is not this
+    code's program, so it is part of every exported program's key."""
+    import hashlib  # noqa: PLC0415
+    import pathlib  # noqa: PLC0415
+
+    digest = hashlib.sha256()
+    root = pathlib.Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        digest.update(str(path.relative_to(root)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def program_key(**fields) -> str:
+    """A file-name-safe key for an exported program: a hash of ``fields`` (everything that
+    shapes the program and everything it closes over), of jax's version and platform, and of
+    `source_fingerprint`."""
+    import hashlib  # noqa: PLC0415
+    import json  # noqa: PLC0415
+
+    text = json.dumps({**fields, "jax": jax.__version__, "platform": jax.default_backend(),
+                       "source": source_fingerprint()}, sort_keys=True, default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def export_program(fn, *args) -> bytes:
+    """``fn`` (jitted) lowered for arguments shaped like ``args``, serialized (jax.export):
+    what `load_programs` compiles without tracing ``fn`` again. Raises where the program
+    cannot be exported (a host callback in it, say)."""
+    return bytes(jax.export.export(fn)(*args).serialize())
+
+
+def load_programs(jobs) -> list:
+    """Compiles serialized programs (`export_program`) side by side, one thread each;
+    returns their executables, as `compile_in_parallel` does.
+
+    ``jobs``: ``(serialized, example_args)`` pairs. Every program is compiled as
+    ``jax.jit(exported.call)``, so a process that loads one finds the compile that the
+    exporting process cached (`export_and_compile`; jax names a program's cache entry by its
+    function, so a normally jitted function's entry is not this one's). ``None`` where a
+    program cannot be loaded or does not fit the arguments, with a warning; the caller then
+    traces and compiles the function itself.
+    """
+    return compile_in_parallel([(_Loader(serialized), args) for serialized, args in jobs])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Loader:
+    """A serialized program with the ``lower`` that `compile_in_parallel` calls on a jitted one."""
+
+    serialized: bytes
+
+    def lower(self, *args):
+        return jax.jit(jax.export.deserialize(bytearray(self.serialized)).call).lower(*args)
+
+
+def export_and_compile(jobs) -> list[bytes | None]:
+    """Exports each ``(jitted_fn, example_args)`` program and compiles it the way
+    `load_programs` will (into the persistent cache, when on), side by side; returns the
+    serialized programs, ``None`` where one could not be exported (with a warning)."""
+    jobs = list(jobs)
+    serialized = []
+    for fn, args in jobs:  # tracing holds the GIL: threads would not overlap it
+        try:
+            serialized.append(export_program(fn, *args))
+        except Exception as err:  # noqa: BLE001 - the caller compiles the ordinary way instead
+            warnings.warn(f"program not exported: {type(err).__name__}: {err}", RuntimeWarning, stacklevel=2)
+            serialized.append(None)
+    load_programs([(s, args) for s, (_, args) in zip(serialized, jobs) if s is not None])
+    return serialized

@@ -503,14 +503,104 @@ def compile_evaluation(policy, *, suites="all", episodes_per_task=50, replan_ste
     return sum(c is not None for c in compiled)
 
 
+def _program_path(programs_dir, name: str, rpolicy: RolloutPolicy, chunk: int, args, policy, *, replan_steps: int,
+                  num_steps: int | None, noise_scale: float) -> pathlib.Path:
+    """Where `export_evaluation` keeps one suite's exported rollout, named by a key of all
+    that shapes it or is baked into it: the suite, the sampler's settings, the policy's
+    configs and norm stats (its params are an argument), the arguments' shapes, jax and the
+    source (`compile_cache.program_key`)."""
+    from driftjax.compile_cache import program_key  # noqa: PLC0415
+
+    key = program_key(
+        suite=name, policy=rpolicy.name, chunk=chunk, replan_steps=replan_steps, num_steps=num_steps,
+        noise_scale=noise_scale, model_config=repr(policy.model_config), config=policy.config,
+        norm_stats=policy.norm_stats.to_json(), cameras=list(policy.cameras),
+        num_cameras_trained=policy.num_cameras_trained,
+        args=repr(jax.tree.map(lambda x: (tuple(np.shape(x)), str(np.asarray(x).dtype)), args)))
+    return pathlib.Path(programs_dir) / f"rollout-{name}-{key}.jaxexport"
+
+
+def _suite_programs(built, *, episodes_per_task: int, seed: int) -> list:
+    """(rollout, its example arguments, suite name, rollout policy, chunk size) per built
+    suite (`suite_rollouts`)."""
+    out = []
+    for name, suite, rpolicy, chunk in built:
+        task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
+        args = (rpolicy.params, *_chunk_args(task_ids, flat, keys, 0, chunk))
+        out.append((make_rollout(suite, rpolicy), args, name, rpolicy, chunk))
+    return out
+
+
+def export_evaluation(policy, programs_dir, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None,
+                      seed=0, chunk_size=None, noise_scale=1.0) -> int:
+    """Exports (jax.export) the MJX rollouts that `evaluate_run` with the same arguments and
+    ``programs=programs_dir`` would run for a trained policy, writes them into
+    ``programs_dir`` and compiles them as it will load them (into the persistent cache,
+    when on); returns how many were exported.
+
+    What `compile_evaluation` does, one step further: that evaluation then skips tracing
+    its rollouts too (most of what is left of their cost once compiled; on a GPU 54-74 s of
+    4 suites' ~95 s). Any checkpoint of a run exports its final checkpoint's programs (the
+    params are an argument); a program is found again only under the same key
+    (`_program_path`). ``policy``: a `LoadedPolicy`.
+    """
+    from driftjax.compile_cache import export_and_compile  # noqa: PLC0415
+
+    built = suite_rollouts(policy, suite_names(suites), image_size=policy.model_config.image_size, expert=False,
+                           random_actions=False, replan_steps=replan_steps, num_steps=num_steps,
+                           noise_scale=noise_scale, episodes_per_task=episodes_per_task, chunk_size=chunk_size)
+    programs = _suite_programs(built, episodes_per_task=episodes_per_task, seed=seed)
+    serialized = export_and_compile([(rollout, args) for rollout, args, *_ in programs])
+    out = pathlib.Path(programs_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for blob, (_, args, name, rpolicy, chunk) in zip(serialized, programs):
+        if blob is not None:
+            path = _program_path(out, name, rpolicy, chunk, args, policy, replan_steps=replan_steps,
+                                 num_steps=num_steps, noise_scale=noise_scale)
+            tmp = path.with_suffix(".partial")
+            tmp.write_bytes(blob)
+            tmp.rename(path)  # a reader never sees half a program
+    return sum(blob is not None for blob in serialized)
+
+
+def _compile_suites(built, policy, programs, *, episodes_per_task: int, seed: int, replan_steps: int, num_steps,
+                    noise_scale) -> tuple[list, int]:
+    """Every built suite's rollout compiled ahead: loaded from ``programs`` (a directory of
+    `export_evaluation`'s) where it holds the suite's, else traced and compiled; returns the
+    executables and how many were loaded."""
+    from driftjax.compile_cache import load_programs  # noqa: PLC0415
+
+    compiled = [None] * len(built)
+    if programs is not None and policy is not None:
+        found = []
+        for i, (_, args, name, rpolicy, chunk) in enumerate(_suite_programs(
+                built, episodes_per_task=episodes_per_task, seed=seed)):
+            path = _program_path(programs, name, rpolicy, chunk, args, policy, replan_steps=replan_steps,
+                                 num_steps=num_steps, noise_scale=noise_scale)
+            if path.is_file():
+                found.append((i, path.read_bytes(), args))
+        for (i, _, _), executable in zip(found, load_programs([(blob, args) for _, blob, args in found])):
+            compiled[i] = executable
+    loaded = sum(c is not None for c in compiled)
+    rest = [i for i, c in enumerate(compiled) if c is None]
+    if rest:
+        traced = compile_rollouts([(built[i][1], built[i][2]) for i in rest], episodes_per_task=episodes_per_task,
+                                  seed=seed, chunk_sizes=[built[i][3] for i in rest])
+        for i, executable in zip(rest, traced):
+            compiled[i] = executable
+    return compiled, loaded
+
+
 def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None,
                  use_ema=True, seed=0, videos=0, chunk_size=None, expert=False, out_dir=None,
-                 backend=None, random_actions=False, policy=None, noise_scale=1.0) -> dict:
+                 backend=None, random_actions=False, policy=None, noise_scale=1.0, programs=None) -> dict:
     """Evaluates a checkpoint (or the scripted expert, or uniform random actions) on the
     tabletop suites and writes the report (JSON + Markdown) to ``out_dir`` (default
     ``<run_dir>/eval``). ``policy``: an already loaded `LoadedPolicy` instead of ``run_dir``.
     ``noise_scale``: the sampler's noise temperature (`vla_policy`); reports at another
-    scale than 1 are named ``results_seed<S>[_nfe<K>]_noise<scale>``."""
+    scale than 1 are named ``results_seed<S>[_nfe<K>]_noise<scale>``. ``programs``: a
+    directory of rollouts exported ahead for these arguments (`export_evaluation`), loaded
+    instead of traced where it holds them (MJX only)."""
     if expert and random_actions:
         raise ValueError("expert and random_actions are exclusive")
     if (expert or random_actions) and noise_scale != 1:
@@ -541,11 +631,12 @@ def evaluate_run(run_dir, *, suites="all", episodes_per_task=50, replan_steps=5,
                            replan_steps=replan_steps, num_steps=num_steps, noise_scale=noise_scale,
                            episodes_per_task=episodes_per_task, chunk_size=chunk_size)
     compiled = [None] * len(built)
-    if backend == "mjx" and len(built) > 1:
+    if backend == "mjx" and (len(built) > 1 or programs is not None):
         t0 = time.perf_counter()
-        compiled = compile_rollouts([(b[1], b[2]) for b in built], episodes_per_task=episodes_per_task, seed=seed,
-                                    chunk_sizes=[b[3] for b in built])
-        print(f"compiled {sum(c is not None for c in compiled)} suite rollouts side by side in "
+        compiled, loaded = _compile_suites(built, policy, programs, episodes_per_task=episodes_per_task, seed=seed,
+                                           replan_steps=replan_steps, num_steps=num_steps, noise_scale=noise_scale)
+        exported = f" ({loaded} exported ahead)" if programs is not None else ""
+        print(f"compiled {sum(c is not None for c in compiled)} suite rollouts side by side{exported} in "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
     results = []
     total = len(names) * 10 * episodes_per_task

@@ -54,3 +54,40 @@ def test_programs_compiled_ahead_are_the_ones_a_cell_runs(tmp_path):
     assert report["warm_eval"]["programs"] == 1 and "jit_rollout" not in report["warm_eval"]["cache_hits"]
     assert report["eval_from_cache"] and report["eval"]["cache_hits"] == ["jit_rollout"]
     assert report["eval"]["programs_from_cache"] >= 1 and report["warm_eval"]["programs_from_cache"] == 0
+
+
+def test_an_exported_program_loads_without_its_function_and_takes_its_params_as_arguments():
+    """`export_program` / `load_programs`: the loaded executable computes what the jitted
+    function does, bit for bit, for params it was not exported with (they are arguments);
+    arguments of another shape, or a blob that is no program, load as None with a warning."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import pytest
+
+    from driftjax.compile_cache import export_program, load_programs
+
+    @jax.jit
+    def fn(params, x):
+        return {"y": jnp.tanh(x @ params["w"] + params["b"]).sum(-1), "n": jnp.argmax(x, -1)}
+
+    params = {"w": jnp.linspace(-1, 1, 12).reshape(4, 3), "b": jnp.ones(3)}
+    x = jnp.arange(8.0).reshape(2, 4) / 7
+    blob = export_program(fn, params, x)
+    assert isinstance(blob, bytes) and blob
+    other = jax.tree.map(lambda a: a * 0.5 + 0.25, params)
+    (loaded,) = load_programs([(blob, (other, x))])
+    for got, want in ((loaded(other, x), fn(other, x)), (loaded(params, x), fn(params, x))):
+        for key in want:
+            np.testing.assert_array_equal(np.asarray(got[key]), np.asarray(want[key]))
+    assert not np.array_equal(np.asarray(loaded(other, x)["y"]), np.asarray(fn(params, x)["y"]))
+    with pytest.warns(RuntimeWarning, match="ahead-of-time compile skipped"):
+        assert load_programs([(blob, (params, jnp.ones((3, 4)))), (b"not a program", (params, x))]) == [None, None]
+
+
+def test_a_program_key_changes_with_what_shapes_the_program():
+    from driftjax.compile_cache import program_key
+
+    key = program_key(suite="spatial", chunk=64)
+    assert key == program_key(chunk=64, suite="spatial") and len(key) == 32 and key.isalnum()
+    assert key != program_key(suite="spatial", chunk=32) and key != program_key(suite="goal", chunk=64)

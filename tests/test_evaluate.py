@@ -343,3 +343,32 @@ def test_noise_scale_zero_makes_the_policy_deterministic(tiny_run):
     for argv in (["--expert", "--noise-scale", "0.5"], ["--checkpoint", str(tiny_run), "--noise-scale", "-1"]):
         with pytest.raises(SystemExit):
             evaluate.main(argv)
+
+
+def test_an_evaluation_loads_the_rollouts_exported_from_an_earlier_checkpoint(tiny_run, tmp_path, monkeypatch, capsys):
+    """The grid exports a cell's evaluation rollouts from its first checkpoint while it
+    trains (`export_evaluation`); the final checkpoint's evaluation loads them instead of
+    tracing them and reports what a traced evaluation reports; programs exported for other
+    arguments (here another chunk size) are not taken for those. MJX on the CPU, on rollouts
+    cut to 4 control steps to keep it short (the loaded program's bit-identity is
+    tests/test_compile_cache.py's)."""
+    import functools
+
+    from driftjax.runtime import load_policy
+
+    monkeypatch.setattr(evaluate, "make_rollout", functools.partial(evaluate.make_rollout, num_steps=4))
+    kwargs = {"suites": "spatial", "episodes_per_task": 1, "replan_steps": 2, "seed": 3, "chunk_size": 4}
+    programs = tmp_path / "programs"
+    assert evaluate.export_evaluation(load_policy(tiny_run, step=100), programs, **kwargs) == 1
+    assert len(list(programs.glob("rollout-spatial-*.jaxexport"))) == 1
+
+    def run(name, **extra):
+        report = evaluate.evaluate_run(tiny_run, backend="mjx", out_dir=tmp_path / name, **{**kwargs, **extra})
+        return report, capsys.readouterr().out
+
+    loaded, out_loaded = run("loaded", programs=programs)
+    traced, out_traced = run("other-chunk", programs=programs, chunk_size=5)
+    assert "compiled 1 suite rollouts side by side (1 exported ahead)" in out_loaded, out_loaded
+    assert "compiled 1 suite rollouts side by side (0 exported ahead)" in out_traced, out_traced
+    assert loaded["step"] == 200 and loaded["overall"] == traced["overall"]
+    assert [t["successes"] for t in loaded["suites"][0]["tasks"]] == [t["successes"] for t in traced["suites"][0]["tasks"]]
