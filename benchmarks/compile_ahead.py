@@ -1,19 +1,21 @@
 """What compiling ahead saves a grid cell: its train step and its evaluation, cold and warmed.
 
 `paper_table.py run` compiles each waiting cell's train step from shapes alone
-(`driftjax.train.precompile`) beside the demo dataset's generation, and each training
-cell's evaluation rollouts from its first checkpoint (`driftjax.evaluate.compile_evaluation`)
-while it trains, each in a process of its own, into JAX's persistent compilation cache.
+(`driftjax.train.precompile`) beside the demo dataset's generation, and exports and
+compiles each training cell's evaluation rollouts from its first checkpoint
+(`driftjax.evaluate.export_evaluation`) while it trains, each in a process of its own, into
+JAX's persistent compilation cache (the exported programs into the run's `programs/`).
 This script checks, on this machine, that the programs the cell later runs are found
 there, and times both sides. Every phase runs in a fresh process on one fresh cache:
 
   1. `precompile` of the cell's train step: the cold compile;
   2. two training steps on a small synthetic dataset: the first step's time (compile
      included) after the precompile, and whether the step came from the cache;
-  3. the evaluation's rollouts compiled from that checkpoint with allocation on demand
-     (as the grid's compile-ahead process has): the cold compile;
-  4. the same rollouts compiled again with the card's pool preallocated, as the cell's own
-     evaluation does (its chunk size follows the memory limit, so a mismatch would miss).
+  3. the evaluation's rollouts exported and compiled from that checkpoint with allocation
+     on demand (as the grid's compile-ahead process has): the cold compile;
+  4. the same rollouts loaded from the exported programs with the card's pool
+     preallocated, as the cell's own evaluation does (its chunk size follows the memory
+     limit, so a mismatch would miss), from the cache and without tracing them.
 
 GPU (one card; the grid's `small` cell at 64 px, four suites):
     python benchmarks/compile_ahead.py --out results/compile_ahead
@@ -39,6 +41,7 @@ from outdir import output_dir  # benchmarks/outdir.py: a script's own folder is 
 
 HERE = pathlib.Path(__file__).resolve().parent
 HIT = re.compile(r"Persistent compilation cache hit for '([^']+)'")
+LOADED_PROGRAM = "jit_call"  # the cache's name for a program `compile_cache.load_programs` compiles
 
 
 def cell_config(budget: str, cell: str, data: str, run: str):
@@ -76,7 +79,11 @@ def phase(args) -> None:
     else:
         row = paper_table.CELLS[args.cell].rows[0]
         kwargs = paper_table.row_evaluation(args.budget, config, row, 0)
-        result = {"programs": evaluate.compile_evaluation(load_policy(args.run), **kwargs)}
+        programs = paper_table.programs_dir(pathlib.Path(args.run))
+        if args.phase == "warm_eval":  # as the grid's compile-ahead process
+            result = {"programs": evaluate.export_evaluation(load_policy(args.run), programs, **kwargs)}
+        else:  # as the cell's evaluation
+            result = {"programs": evaluate.compile_evaluation(load_policy(args.run), programs=programs, **kwargs)}
     result["seconds"] = time.perf_counter() - t0
     result["programs_from_cache"] = persistent_cache_hits()
     print("RESULT " + json.dumps(result), flush=True)
@@ -150,13 +157,14 @@ def main(argv=None) -> int:
     if args.eval:
         measure("warm_eval", "warm_eval", on_demand)
         measure("eval", "eval", mem)
-        report["eval_from_cache"] = report["eval"]["cache_hits"].count("jit_rollout") == report["eval"]["programs"]
+        # jax names a cache entry by its function: an exported program loads as `jit(call)`
+        report["eval_from_cache"] = report["eval"]["cache_hits"].count(LOADED_PROGRAM) == report["eval"]["programs"]
     (out / "compile_ahead.json").write_text(json.dumps(report, indent=2))
     print(f"train step: cold compile {report['precompile']['compile_s']:.0f} s, first step after it "
           f"{report['train'].get('first_step_s')} s (from the cache: {report['train_step_from_cache']})")
     if args.eval:
-        print(f"evaluation: cold compile {report['warm_eval']['seconds']:.0f} s, again with the pool preallocated "
-              f"{report['eval']['seconds']:.0f} s (from the cache: {report['eval_from_cache']})")
+        print(f"evaluation: exported and compiled cold in {report['warm_eval']['seconds']:.0f} s, loaded with the pool "
+              f"preallocated in {report['eval']['seconds']:.0f} s (from the cache: {report['eval_from_cache']})")
     print(f"wrote {out / 'compile_ahead.json'}")
     return 0
 

@@ -358,10 +358,18 @@ def child_precompile(budget: str, cell: str, seed: int, runs_dir: pathlib.Path) 
 NOTHING_TO_COMPILE = 3  # `child_warm_eval`'s exit status where evaluations do not run on MJX
 
 
+def programs_dir(run: pathlib.Path) -> pathlib.Path:
+    """Where a cell's evaluation rollouts exported ahead are kept (`child_warm_eval`)."""
+    return run / "programs"
+
+
 def child_warm_eval(budget: str, cell: str, seed: int, runs_dir: pathlib.Path) -> None:
-    """Compiles a training cell's evaluation rollouts (every row's) into the persistent cache
-    from its newest checkpoint: the programs take the params as an argument, so the final
-    checkpoint's evaluation, later in the cell's own process, finds them there."""
+    """Exports a training cell's evaluation rollouts (every row's) from its newest
+    checkpoint into `programs_dir` and compiles them into the persistent cache: the
+    programs take the params as an argument, so the final checkpoint's evaluation, later in
+    the cell's own process, loads them without tracing and finds their compile there. Where
+    they cannot be exported, they are compiled the ordinary way (the evaluation then traces
+    them and finds that compile)."""
     from driftjax import evaluate
     from driftjax.compile_cache import enable_compilation_cache
     from driftjax.runtime import load_policy
@@ -375,8 +383,13 @@ def child_warm_eval(budget: str, cell: str, seed: int, runs_dir: pathlib.Path) -
     for row in CELLS[cell].rows:
         t0 = time.time()
         kwargs = row_evaluation(budget, config, row, seed)
-        n = evaluate.compile_evaluation(policy, **kwargs)
-        print(f"compiled {row.name}'s {n} suite rollouts (from step {policy.step}) in {time.time() - t0:.0f} s",
+        try:
+            n = evaluate.export_evaluation(policy, programs_dir(pathlib.Path(config.run_dir)), **kwargs)
+            how = "exported and compiled"
+        except Exception as e:  # noqa: BLE001 - an optimization: the cell then traces its rollouts
+            print(f"exporting {row.name}'s rollouts failed ({type(e).__name__}: {e}); compiling them only", flush=True)
+            n, how = evaluate.compile_evaluation(policy, **kwargs), "compiled"
+        print(f"{how} {row.name}'s {n} suite rollouts (from step {policy.step}) in {time.time() - t0:.0f} s",
               flush=True)
 
 
@@ -416,6 +429,7 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
             config.run_dir if CELLS[cell].trains else None, **row_evaluation(budget, config, row, seed),
             use_ema=True, videos=videos if row is CELLS[cell].rows[0] else 0,
             random_actions=not CELLS[cell].trains, out_dir=pathlib.Path(config.run_dir) / "eval",
+            programs=programs_dir(rd) if CELLS[cell].trains else None,
         )
         eval_s = time.time() - t1
         diagnostics = cell_diagnostics(rd, budget, row.num_steps) if CELLS[cell].trains else None

@@ -482,24 +482,24 @@ def suite_rollouts(policy, names, *, image_size: int, expert: bool, random_actio
 
 
 def compile_evaluation(policy, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None, seed=0,
-                       chunk_size=None, noise_scale=1.0) -> int:
+                       chunk_size=None, noise_scale=1.0, programs=None) -> int:
     """Compiles the MJX rollouts that `evaluate_run` would run for a trained policy with the
     same arguments, into the persistent compilation cache, without running an episode;
     returns how many compiled.
 
     The rollouts take the params as an argument, so any checkpoint of a run compiles the
-    programs its final checkpoint's evaluation runs: a grid compiles them from a cell's first
-    checkpoint, in another process while the training goes on, and the evaluation then
-    finds them in the cache (`small` on four suites, an H100: 97 s instead of 135 s; loading
-    a program still traces it, which is most of the rest). The cache must be on
-    (`driftjax.compile_cache.enable_compilation_cache`), else nothing is kept.
+    programs its final checkpoint's evaluation runs (`small` on four suites, an H100: 97 s
+    from the cache instead of 135 s cold; loading a program still traces it, which is most
+    of the rest, unless it was exported ahead: `export_evaluation`, which the grid uses).
+    ``programs``: as for `evaluate_run` (loaded where found, the rest traced). The cache
+    must be on (`driftjax.compile_cache.enable_compilation_cache`), else nothing is kept.
     ``policy``: a `LoadedPolicy`. ``seed`` only picks episodes' values, not the programs.
     """
     built = suite_rollouts(policy, suite_names(suites), image_size=policy.model_config.image_size, expert=False,
                            random_actions=False, replan_steps=replan_steps, num_steps=num_steps,
                            noise_scale=noise_scale, episodes_per_task=episodes_per_task, chunk_size=chunk_size)
-    compiled = compile_rollouts([(b[1], b[2]) for b in built], episodes_per_task=episodes_per_task, seed=seed,
-                                chunk_sizes=[b[3] for b in built])
+    compiled, _ = _compile_suites(built, policy, programs, episodes_per_task=episodes_per_task, seed=seed,
+                                  replan_steps=replan_steps, num_steps=num_steps, noise_scale=noise_scale)
     return sum(c is not None for c in compiled)
 
 

@@ -35,8 +35,9 @@ def test_programs_compiled_ahead_are_the_ones_a_cell_runs(tmp_path):
     """benchmarks/compile_ahead.py --quick, on a fresh cache: the train step that
     `train.precompile` compiles from shapes alone is the one `train` then loads instead of
     compiling (both JAX's log and `persistent_cache_hits` say so), and the rollouts that
-    `evaluate.compile_evaluation` compiles from a checkpoint are found again in a process
-    with other allocator settings."""
+    `evaluate.export_evaluation` exports and compiles from a checkpoint are loaded from the
+    exported programs and found in the cache again in a process with other allocator
+    settings."""
     import json
     import os
     import pathlib
@@ -51,8 +52,8 @@ def test_programs_compiled_ahead_are_the_ones_a_cell_runs(tmp_path):
     report = json.loads((tmp_path / "compile_ahead.json").read_text())
     assert report["precompile"]["cache_hits"] == []  # the cache was fresh: the precompile compiled
     assert report["train_step_from_cache"] and report["train"]["first_step_from_cache"]
-    assert report["warm_eval"]["programs"] == 1 and "jit_rollout" not in report["warm_eval"]["cache_hits"]
-    assert report["eval_from_cache"] and report["eval"]["cache_hits"] == ["jit_rollout"]
+    assert report["warm_eval"]["programs"] == 1 and report["warm_eval"]["cache_hits"] == []
+    assert report["eval_from_cache"] and report["eval"]["cache_hits"] == ["jit_call"]  # loaded, not traced
     assert report["eval"]["programs_from_cache"] >= 1 and report["warm_eval"]["programs_from_cache"] == 0
 
 
