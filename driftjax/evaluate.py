@@ -516,7 +516,7 @@ def _program_path(programs_dir, name: str, rpolicy: RolloutPolicy, chunk: int, a
         noise_scale=noise_scale, model_config=repr(policy.model_config), config=policy.config,
         norm_stats=policy.norm_stats.to_json(), cameras=list(policy.cameras),
         num_cameras_trained=policy.num_cameras_trained,
-        args=repr(jax.tree.map(lambda x: (tuple(np.shape(x)), str(np.asarray(x).dtype)), args)))
+        args=repr(jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), args)))
     return pathlib.Path(programs_dir) / f"rollout-{name}-{key}.jaxexport"
 
 
