@@ -1,13 +1,16 @@
 """JAX's persistent compilation cache, on by default for driftjax's entry points.
 
 Compiling a scanned VLA or a vmapped MJX rollout takes tens of seconds; the cache makes the
-second run (a resume, an evaluation of the same shapes, the test suite) skip it.
+second run (a resume, an evaluation of the same shapes, the test suite) skip it. Programs
+compiled side by side in threads, and programs exported ahead (`jax.export`), which a later
+process loads without tracing their Python function again, are here too.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import os
 import warnings
 
@@ -98,9 +101,11 @@ def call_compiled(compiled, fallback, *args):
 # straight to compiling, which the cache then answers.
 
 
+@functools.cache
 def source_fingerprint() -> str:
-    """A hash of driftjax's own source files: a program exported by other code is not this
-    code's program, so it is part of every exported program's key."""
+    """A hash of driftjax's own source files (as this process first read them): a program
+    exported by other code is not this code's program, so it is part of every exported
+    program's key."""
     import hashlib  # noqa: PLC0415
     import pathlib  # noqa: PLC0415
 
