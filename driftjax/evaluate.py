@@ -536,7 +536,8 @@ def export_evaluation(policy, programs_dir, *, suites="all", episodes_per_task=5
     """Exports (jax.export) the MJX rollouts that `evaluate_run` with the same arguments and
     ``programs=programs_dir`` would run for a trained policy, writes them into
     ``programs_dir`` and compiles them as it will load them (into the persistent cache,
-    when on); returns how many were exported.
+    when on); returns how many were exported. A rollout that cannot be exported is
+    compiled the ordinary way instead (`compile_evaluation`), for the evaluation to trace.
 
     What `compile_evaluation` does, one step further: that evaluation then skips tracing
     its rollouts too (most of what is left of their cost once compiled; on a GPU 54-74 s of
@@ -551,6 +552,9 @@ def export_evaluation(policy, programs_dir, *, suites="all", episodes_per_task=5
                            noise_scale=noise_scale, episodes_per_task=episodes_per_task, chunk_size=chunk_size)
     programs = _suite_programs(built, episodes_per_task=episodes_per_task, seed=seed)
     serialized = export_and_compile([(rollout, args) for rollout, args, *_ in programs])
+    if failed := [i for i, blob in enumerate(serialized) if blob is None]:  # compiled the ordinary way instead
+        compile_rollouts([(built[i][1], built[i][2]) for i in failed], episodes_per_task=episodes_per_task, seed=seed,
+                         chunk_sizes=[built[i][3] for i in failed])
     out = pathlib.Path(programs_dir)
     out.mkdir(parents=True, exist_ok=True)
     for blob, (_, args, name, rpolicy, chunk) in zip(serialized, programs):

@@ -372,3 +372,26 @@ def test_an_evaluation_loads_the_rollouts_exported_from_an_earlier_checkpoint(ti
     assert "compiled 1 suite rollouts side by side (0 exported ahead)" in out_traced, out_traced
     assert loaded["step"] == 200 and loaded["overall"] == traced["overall"]
     assert [t["successes"] for t in loaded["suites"][0]["tasks"]] == [t["successes"] for t in traced["suites"][0]["tasks"]]
+
+
+def test_a_rollout_that_cannot_be_exported_is_compiled_the_ordinary_way(monkeypatch):
+    """`export_evaluation` stands in for `compile_evaluation` in the grid: where jax.export
+    refuses a rollout, that rollout is still compiled ahead (for the evaluation to trace and
+    find in the cache), and no program file is written for it."""
+    import dataclasses
+    import pathlib
+    import tempfile
+
+    from driftjax import compile_cache
+
+    compiled = []
+    monkeypatch.setattr(compile_cache, "export_and_compile", lambda jobs: [None for _ in jobs])
+    monkeypatch.setattr(evaluate, "compile_rollouts", lambda pairs, **kw: compiled.extend(s for s, _ in pairs) or [])
+    fake = {"spatial": object(), "goal": object()}
+    monkeypatch.setattr(evaluate, "suite_rollouts", lambda policy, names, **kw: [
+        (n, fake[n], dataclasses.replace(evaluate.random_policy(), params={}), 4) for n in names])
+    monkeypatch.setattr(evaluate, "_suite_programs", lambda built, **kw: [(None, (), *b[:1], b[2], b[3]) for b in built])
+    policy = type("P", (), {"model_config": type("C", (), {"image_size": 32})()})()
+    with tempfile.TemporaryDirectory() as d:
+        assert evaluate.export_evaluation(policy, d, suites="spatial,goal") == 0
+        assert compiled == [fake["spatial"], fake["goal"]] and not list(pathlib.Path(d).iterdir())

@@ -383,8 +383,10 @@ def test_cuts_for_deadline_keep_the_cells_nearest_to_done(progress, time_left, c
     assert pt.cuts_for_deadline(progress, time_left) == cuts
 
 
-def test_the_grid_cuts_the_cell_that_would_keep_the_other_past_the_deadline(tmp_path, monkeypatch, capsys):
-    results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
+def _two_training_cells(tmp_path, monkeypatch, when_both_run=lambda: None):
+    """Fakes a grid's processes for cell "fake-train": seed 42 nearly done (9000 of 10,000
+    steps, 4 s left), seed 43 barely started (1000, never ends); each trains at 100 steps/s.
+    ``when_both_run`` is called as seed 43 starts."""
     monkeypatch.setitem(pt.CELLS, "fake-train", dataclasses.replace(pt.CELLS["random"], trains=True))
     monkeypatch.setattr(pt, "data_dir", lambda *a: tmp_path / "no-data")
 
@@ -393,16 +395,22 @@ def test_the_grid_cuts_the_cell_that_would_keep_the_other_past_the_deadline(tmp_
             return subprocess.Popen([sys.executable, "-c", "pass"])
         opts = dict(zip(args_list[1::2], args_list[2::2]))
         seed = int(opts["--seed"])
-        step = {42: 9000, 43: 1000}[seed]  # seed 42 is nearly done, seed 43 barely started
+        step = {42: 9000, 43: 1000}[seed]
         log.parent.mkdir(parents=True, exist_ok=True)
         log.write_text(f"step {step - 250}/10000 loss 1 lr 1e-4 100.0 steps/s\nstep {step}/10000 loss 1 lr 1e-4 100.0 steps/s\n")
         if seed == 43:
+            when_both_run()
             return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
         record = _record("random", seed, [0.0] * 4, budget="cpu", cell="fake-train")
         script = f"import time, pathlib; time.sleep(4); pathlib.Path({opts['--out-json']!r}).write_text({json.dumps([record])!r})"
         return subprocess.Popen([sys.executable, "-c", script])
 
     monkeypatch.setattr(pt, "_spawn", fake_spawn)
+
+
+def test_the_grid_cuts_the_cell_that_would_keep_the_other_past_the_deadline(tmp_path, monkeypatch, capsys):
+    results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
+    _two_training_cells(tmp_path, monkeypatch)
     # together: 10,000 steps at 200 steps/s + 1 s = 51 s > 30; seed 42's 1000 alone: 6 s
     rc = pt.main(["run", "--budget", "cpu", "--cells", "fake-train", "--seeds", "42,43", "--results", str(results),
                   "--runs-dir", str(runs), "--jobs", "2", "--deadline-s", "30", "--eval-estimate-s", "1",
@@ -419,28 +427,14 @@ def test_a_deadline_request_moves_the_running_grids_deadline(tmp_path, monkeypat
     grid started without one takes it up and cuts by it; a request left by an earlier run
     is ignored."""
     results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
-    monkeypatch.setitem(pt.CELLS, "fake-train", dataclasses.replace(pt.CELLS["random"], trains=True))
-    monkeypatch.setattr(pt, "data_dir", lambda *a: tmp_path / "no-data")
     stale = pt.deadline_request(runs.resolve(), "cpu")
     stale.parent.mkdir(parents=True)
     stale.write_text("1.0\n")  # long past: a grid that took it would kill every cell at once
 
-    def fake_spawn(args_list, log, env):
-        if args_list[0] == "_data":
-            return subprocess.Popen([sys.executable, "-c", "pass"])
-        opts = dict(zip(args_list[1::2], args_list[2::2]))
-        seed = int(opts["--seed"])
-        step = {42: 9000, 43: 1000}[seed]
-        log.parent.mkdir(parents=True, exist_ok=True)
-        log.write_text(f"step {step - 250}/10000 loss 1 lr 1e-4 100.0 steps/s\nstep {step}/10000 loss 1 lr 1e-4 100.0 steps/s\n")
-        if seed == 43:  # both running: now the deadline comes
-            assert pt.main(["deadline", "--budget", "cpu", "--in-s", "30", "--runs-dir", str(runs)]) == 0
-            return subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
-        record = _record("random", seed, [0.0] * 4, budget="cpu", cell="fake-train")
-        script = f"import time, pathlib; time.sleep(4); pathlib.Path({opts['--out-json']!r}).write_text({json.dumps([record])!r})"
-        return subprocess.Popen([sys.executable, "-c", script])
+    def deadline_comes():  # both running, as the session's second call finds them
+        assert pt.main(["deadline", "--budget", "cpu", "--in-s", "30", "--runs-dir", str(runs)]) == 0
 
-    monkeypatch.setattr(pt, "_spawn", fake_spawn)
+    _two_training_cells(tmp_path, monkeypatch, deadline_comes)
     rc = pt.main(["run", "--budget", "cpu", "--cells", "fake-train", "--seeds", "42,43", "--results", str(results),
                   "--runs-dir", str(runs), "--jobs", "2", "--eval-estimate-s", "1", "--no-compile-ahead"])
     out = capsys.readouterr().out
