@@ -57,16 +57,18 @@ if [ "${1:-}" = watch ]; then
   records() { cat "$LOG/paper_grid.jsonl" 2>/dev/null | wc -l; }
   seen=$(records)
   while [ $SECONDS -lt $end ] && [ ! -f "$LOG/DONE" ] && [ "$(records)" -le "$seen" ]; do sleep 10; done
+  # Pack before printing: a reader that stops early (session 39 piped a watch through
+  # `head`) kills this script at its next write, and nothing packed after that comes back.
+  if [ -n "${OUT:-}" ]; then
+    tar czf "$OUT/session.tgz" "$LOG" $(ls -d runs/paper/logs 2>/dev/null) \
+      $(ls -d runs/paper/"$BUDGET"-*/metrics.jsonl runs/paper/"$BUDGET"-*/eval 2>/dev/null)
+  fi
   cat "$LOG/card.txt" "$LOG/session.log" 2>/dev/null
   for f in "$LOG"/*.log runs/paper/logs/"$BUDGET"-*.log; do
     [ -f "$f" ] && { echo "== $f"; grep -v -i "warp\|cuda_timer" "$f" | tail -8; }
   done
   nvidia-smi --query-gpu=name,utilization.gpu,memory.used --format=csv 2>/dev/null
-  if [ -n "${OUT:-}" ]; then
-    tar czf "$OUT/session.tgz" "$LOG" runs/paper/logs \
-      $(ls -d runs/paper/"$BUDGET"-*/metrics.jsonl runs/paper/"$BUDGET"-*/eval 2>/dev/null)
-    ls -l "$OUT"
-  fi
+  [ -n "${OUT:-}" ] && ls -l "$OUT"
   exit 0
 fi
 

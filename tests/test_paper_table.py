@@ -9,6 +9,7 @@ import shutil
 import statistics
 import subprocess
 import sys
+import tarfile
 
 import pytest
 
@@ -544,3 +545,19 @@ def test_a_gpu_session_watch_returns_once_a_cell_is_recorded(tmp_path):
     subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_session.sh"), "watch", "300"], capture_output=True,
                    check=True, env=env, timeout=120)
     assert 3 <= time.time() - t0 < 60
+
+
+def test_a_gpu_session_watch_packs_its_files_before_a_reader_can_stop_it(tmp_path):
+    """Session 39 piped a watch through `head`: the script died at its first write after
+    `head` had its lines, before packing, and the call brought nothing back. It packs first."""
+    log, out = tmp_path / "session", tmp_path / "out"
+    log.mkdir()
+    out.mkdir()
+    (log / "session.log").write_text("a progress line of the session\n" * 100_000)  # far more than a pipe holds
+    env = {**{k: v for k, v in os.environ.items() if k not in ("BUDGET",)}, "LOG": str(log), "OUT": str(out)}
+    script = ROOT / "benchmarks" / "gpu_session.sh"
+    done = subprocess.run(["bash", "-c", f"bash {script} watch 0 | head -1"], capture_output=True, text=True,
+                          env=env, timeout=120)
+    assert done.stdout.startswith("watch: budget")
+    with tarfile.open(out / "session.tgz") as tar:
+        assert any(name.endswith("session/session.log") for name in tar.getnames())
