@@ -481,6 +481,14 @@ def suite_rollouts(policy, names, *, image_size: int, expert: bool, random_actio
     return built
 
 
+def _policy_suites(policy, suites, *, episodes_per_task: int, replan_steps: int, num_steps, noise_scale,
+                   chunk_size) -> list:
+    """`suite_rollouts` for a trained policy at its own image size."""
+    return suite_rollouts(policy, suite_names(suites), image_size=policy.model_config.image_size, expert=False,
+                          random_actions=False, replan_steps=replan_steps, num_steps=num_steps,
+                          noise_scale=noise_scale, episodes_per_task=episodes_per_task, chunk_size=chunk_size)
+
+
 def compile_evaluation(policy, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None, seed=0,
                        chunk_size=None, noise_scale=1.0, programs=None) -> int:
     """Compiles the MJX rollouts that `evaluate_run` would run for a trained policy with the
@@ -495,40 +503,43 @@ def compile_evaluation(policy, *, suites="all", episodes_per_task=50, replan_ste
     must be on (`driftjax.compile_cache.enable_compilation_cache`), else nothing is kept.
     ``policy``: a `LoadedPolicy`. ``seed`` only picks episodes' values, not the programs.
     """
-    built = suite_rollouts(policy, suite_names(suites), image_size=policy.model_config.image_size, expert=False,
-                           random_actions=False, replan_steps=replan_steps, num_steps=num_steps,
-                           noise_scale=noise_scale, episodes_per_task=episodes_per_task, chunk_size=chunk_size)
-    compiled, _ = _compile_suites(built, policy, programs, episodes_per_task=episodes_per_task, seed=seed,
-                                  replan_steps=replan_steps, num_steps=num_steps, noise_scale=noise_scale)
+    sampler = {"replan_steps": replan_steps, "num_steps": num_steps, "noise_scale": noise_scale}
+    built = _policy_suites(policy, suites, episodes_per_task=episodes_per_task, chunk_size=chunk_size, **sampler)
+    compiled, _ = _compile_suites(built, policy, programs, episodes_per_task=episodes_per_task, seed=seed, **sampler)
     return sum(c is not None for c in compiled)
 
 
-def _program_path(programs_dir, name: str, rpolicy: RolloutPolicy, chunk: int, args, policy, *, replan_steps: int,
-                  num_steps: int | None, noise_scale: float) -> pathlib.Path:
-    """Where `export_evaluation` keeps one suite's exported rollout, named by a key of all
-    that shapes it or is baked into it: the suite, the sampler's settings, the policy's
+def _suite_programs(built, policy, programs_dir, *, episodes_per_task: int, seed: int, replan_steps: int,
+                    num_steps: int | None, noise_scale: float) -> list:
+    """(rollout, its example arguments, where `export_evaluation` keeps its exported
+    program) per built suite (`suite_rollouts`). The file is named by a key of all that
+    shapes the program or is baked into it: the suite, the sampler's settings, the policy's
     configs and norm stats (its params are an argument), the arguments' shapes, jax and the
     source (`compile_cache.program_key`)."""
     from driftjax.compile_cache import program_key  # noqa: PLC0415
 
-    key = program_key(
-        suite=name, policy=rpolicy.name, chunk=chunk, replan_steps=replan_steps, num_steps=num_steps,
-        noise_scale=noise_scale, model_config=repr(policy.model_config), config=policy.config,
-        norm_stats=policy.norm_stats.to_json(), cameras=list(policy.cameras),
-        num_cameras_trained=policy.num_cameras_trained,
-        args=repr(jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), args)))
-    return pathlib.Path(programs_dir) / f"rollout-{name}-{key}.jaxexport"
-
-
-def _suite_programs(built, *, episodes_per_task: int, seed: int) -> list:
-    """(rollout, its example arguments, suite name, rollout policy, chunk size) per built
-    suite (`suite_rollouts`)."""
     out = []
     for name, suite, rpolicy, chunk in built:
         task_ids, flat, keys = episode_table(suite, episodes_per_task, seed)
         args = (rpolicy.params, *_chunk_args(task_ids, flat, keys, 0, chunk))
-        out.append((make_rollout(suite, rpolicy), args, name, rpolicy, chunk))
+        key = program_key(
+            suite=name, policy=rpolicy.name, chunk=chunk, replan_steps=replan_steps, num_steps=num_steps,
+            noise_scale=noise_scale, model_config=repr(policy.model_config), config=policy.config,
+            norm_stats=policy.norm_stats.to_json(), cameras=list(policy.cameras),
+            num_cameras_trained=policy.num_cameras_trained,
+            args=repr(jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), args)))
+        path = pathlib.Path(programs_dir) / f"rollout-{name}-{key}.jaxexport"
+        out.append((make_rollout(suite, rpolicy), args, path))
     return out
+
+
+def _compile_traced(built, indices: list[int], *, episodes_per_task: int, seed: int) -> list:
+    """The rollouts of the built suites at ``indices`` traced and compiled side by side
+    (`compile_rollouts`), in that order."""
+    if not indices:
+        return []
+    return compile_rollouts([(built[i][1], built[i][2]) for i in indices], episodes_per_task=episodes_per_task,
+                            seed=seed, chunk_sizes=[built[i][3] for i in indices])
 
 
 def export_evaluation(policy, programs_dir, *, suites="all", episodes_per_task=50, replan_steps=5, num_steps=None,
@@ -543,24 +554,19 @@ def export_evaluation(policy, programs_dir, *, suites="all", episodes_per_task=5
     its rollouts too (most of what is left of their cost once compiled; on a GPU 54-74 s of
     4 suites' ~95 s). Any checkpoint of a run exports its final checkpoint's programs (the
     params are an argument); a program is found again only under the same key
-    (`_program_path`). ``policy``: a `LoadedPolicy`.
+    (`_suite_programs`). ``policy``: a `LoadedPolicy`.
     """
     from driftjax.compile_cache import export_and_compile  # noqa: PLC0415
 
-    built = suite_rollouts(policy, suite_names(suites), image_size=policy.model_config.image_size, expert=False,
-                           random_actions=False, replan_steps=replan_steps, num_steps=num_steps,
-                           noise_scale=noise_scale, episodes_per_task=episodes_per_task, chunk_size=chunk_size)
-    programs = _suite_programs(built, episodes_per_task=episodes_per_task, seed=seed)
-    serialized = export_and_compile([(rollout, args) for rollout, args, *_ in programs])
-    if failed := [i for i, blob in enumerate(serialized) if blob is None]:  # compiled the ordinary way instead
-        compile_rollouts([(built[i][1], built[i][2]) for i in failed], episodes_per_task=episodes_per_task, seed=seed,
-                         chunk_sizes=[built[i][3] for i in failed])
-    out = pathlib.Path(programs_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    for blob, (_, args, name, rpolicy, chunk) in zip(serialized, programs):
+    sampler = {"replan_steps": replan_steps, "num_steps": num_steps, "noise_scale": noise_scale}
+    built = _policy_suites(policy, suites, episodes_per_task=episodes_per_task, chunk_size=chunk_size, **sampler)
+    programs = _suite_programs(built, policy, programs_dir, episodes_per_task=episodes_per_task, seed=seed, **sampler)
+    serialized = export_and_compile([(rollout, args) for rollout, args, _ in programs])
+    _compile_traced(built, [i for i, blob in enumerate(serialized) if blob is None],  # the ordinary way instead
+                    episodes_per_task=episodes_per_task, seed=seed)
+    pathlib.Path(programs_dir).mkdir(parents=True, exist_ok=True)
+    for blob, (_, _, path) in zip(serialized, programs):
         if blob is not None:
-            path = _program_path(out, name, rpolicy, chunk, args, policy, replan_steps=replan_steps,
-                                 num_steps=num_steps, noise_scale=noise_scale)
             tmp = path.with_suffix(".partial")
             tmp.write_bytes(blob)
             tmp.rename(path)  # a reader never sees half a program
@@ -576,22 +582,15 @@ def _compile_suites(built, policy, programs, *, episodes_per_task: int, seed: in
 
     compiled = [None] * len(built)
     if programs is not None and policy is not None:
-        found = []
-        for i, (_, args, name, rpolicy, chunk) in enumerate(_suite_programs(
-                built, episodes_per_task=episodes_per_task, seed=seed)):
-            path = _program_path(programs, name, rpolicy, chunk, args, policy, replan_steps=replan_steps,
-                                 num_steps=num_steps, noise_scale=noise_scale)
-            if path.is_file():
-                found.append((i, path.read_bytes(), args))
+        found = [(i, path.read_bytes(), args) for i, (_, args, path) in enumerate(_suite_programs(
+            built, policy, programs, episodes_per_task=episodes_per_task, seed=seed, replan_steps=replan_steps,
+            num_steps=num_steps, noise_scale=noise_scale)) if path.is_file()]
         for (i, _, _), executable in zip(found, load_programs([(blob, args) for _, blob, args in found])):
             compiled[i] = executable
     loaded = sum(c is not None for c in compiled)
     rest = [i for i, c in enumerate(compiled) if c is None]
-    if rest:
-        traced = compile_rollouts([(built[i][1], built[i][2]) for i in rest], episodes_per_task=episodes_per_task,
-                                  seed=seed, chunk_sizes=[built[i][3] for i in rest])
-        for i, executable in zip(rest, traced):
-            compiled[i] = executable
+    for i, executable in zip(rest, _compile_traced(built, rest, episodes_per_task=episodes_per_task, seed=seed)):
+        compiled[i] = executable
     return compiled, loaded
 
 

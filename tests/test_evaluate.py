@@ -390,7 +390,8 @@ def test_a_rollout_that_cannot_be_exported_is_compiled_the_ordinary_way(monkeypa
     fake = {"spatial": object(), "goal": object()}
     monkeypatch.setattr(evaluate, "suite_rollouts", lambda policy, names, **kw: [
         (n, fake[n], dataclasses.replace(evaluate.random_policy(), params={}), 4) for n in names])
-    monkeypatch.setattr(evaluate, "_suite_programs", lambda built, **kw: [(None, (), *b[:1], b[2], b[3]) for b in built])
+    monkeypatch.setattr(evaluate, "_suite_programs",
+                        lambda built, policy, d, **kw: [(None, (), pathlib.Path(d) / b[0]) for b in built])
     policy = type("P", (), {"model_config": type("C", (), {"image_size": 32})()})()
     with tempfile.TemporaryDirectory() as d:
         assert evaluate.export_evaluation(policy, d, suites="spatial,goal") == 0
