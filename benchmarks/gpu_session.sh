@@ -68,6 +68,11 @@ if [ "${1:-}" = watch ]; then
     [ -f "$f" ] && { echo "== $f"; grep -v -i "warp\|cuda_timer" "$f" | tail -8; }
   done
   nvidia-smi --query-gpu=name,utilization.gpu,memory.used --format=csv 2>/dev/null
+  # How big the compiled programs are (whether carrying some to the next machine would fit
+  # the 64 MiB a call carries): entries, total, the largest.
+  cache=${DRIFTJAX_JAX_CACHE:-$HOME/.cache/driftjax/jax}
+  [ -d "$cache" ] && echo "compilation cache $cache: $(ls "$cache" | wc -l) entries, $(du -sh "$cache" | cut -f1);" \
+    "largest (bytes): $(ls -lS "$cache" | awk 'NR > 1 && NR <= 9 {printf "%s ", $5}')"
   [ -n "${OUT:-}" ] && ls -l "$OUT"
   exit 0
 fi

@@ -394,9 +394,11 @@ def child_warm_eval(budget: str, cell: str, seed: int, runs_dir: pathlib.Path) -
 
 
 def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_json: pathlib.Path,
-               videos: int = 0, keep_every: int = 0) -> None:
+               videos: int = 0, keep_every: int = 0, train_only: bool = False) -> None:
     """Trains one cell, evaluates its rows (``videos`` GIFs per suite of the first row, in
-    ``<run_dir>/eval/videos``), writes their records to ``out_json``."""
+    ``<run_dir>/eval/videos``), writes their records to ``out_json``. ``train_only``: a
+    parent trained again for its post-training cells, whose rows are recorded already:
+    train it (or find it trained) and write no records."""
     import jax
 
     from driftjax import evaluate
@@ -415,11 +417,17 @@ def child_cell(budget: str, cell: str, seed: int, runs_dir: pathlib.Path, out_js
     if not CELLS[cell].trains:
         metrics = {}
     elif is_trained(rd, budget):  # trained by a run that was cut while evaluating
-        print(f"{rd} is trained already (step {latest_step(rd)}): evaluating only", flush=True)
+        print(f"{rd} is trained already (step {latest_step(rd)})" + ("" if train_only else ": evaluating only"),
+              flush=True)
         metrics = last_metrics(rd)
     else:  # fresh, or resumed from the checkpoint of a run cut at the deadline
         metrics = train(config, resume=resumed_from is not None).get("metrics") or last_metrics(rd)
     train_s = time.time() - t0
+    if train_only:
+        print(f"trained only, in {train_s:.0f} s: {cell} s{seed}'s rows are recorded already, so it is not "
+              "evaluated again", flush=True)
+        out_json.write_text("[]")
+        return
     # whose demos it learned from (a random policy learns from none: today's)
     demonstrator = demonstrator_of(rd) if CELLS[cell].trains else DEMONSTRATOR_VERSION
     records = []
@@ -465,6 +473,7 @@ class Job:
     started: float
     out_json: pathlib.Path
     log: pathlib.Path
+    evaluates: bool = True  # False: a parent trained again only for its post-training cells
 
 
 def _child_env(jobs: int) -> dict:
@@ -558,7 +567,7 @@ class CompileAhead:
             busy += 1
         for job in running if self.evaluations_on_mjx else ():
             rd = run_dir(self.runs_dir, self.budget, job.cell, job.seed)
-            if ((job.cell, job.seed) in self.evals_started or not CELLS[job.cell].trains
+            if ((job.cell, job.seed) in self.evals_started or not CELLS[job.cell].trains or not job.evaluates
                     or latest_step(rd) is None or is_trained(rd, self.budget)):
                 continue
             self.evals_started.add((job.cell, job.seed))
@@ -684,11 +693,14 @@ def _tail(path: pathlib.Path, n: int = 15) -> str:
         return ""
 
 
-def plan_line(budget: str, wanted: int, already: int, to_run: int, jobs: int, results_path) -> str:
+def plan_line(budget: str, wanted: int, already: int, to_run: int, jobs: int, results_path,
+              parents_evaluated: bool = False) -> str:
     """The grid's opening line. ``to_run`` counts the parents it trains again for post-training
-    cells whose parent checkpoint is not on this machine, so it can exceed ``wanted - already``."""
+    cells whose parent checkpoint is not on this machine, so it can exceed ``wanted - already``;
+    ``parents_evaluated``: whether those are evaluated again too (``--evaluate-parents``)."""
     parents = to_run - (wanted - already)
-    again = f" ({parents} of them a parent trained again for its post-training cells)" if parents else ""
+    how = "" if parents_evaluated else ", trained only"
+    again = f" ({parents} of them a parent trained again for its post-training cells{how})" if parents else ""
     return (f"paper grid, budget {budget!r}: {wanted} cells wanted, {already} already in {results_path}, "
             f"{to_run} to run{again}, {jobs} at a time")
 
@@ -699,22 +711,28 @@ def run_grid(args) -> int:
     budget = args.budget
     seeds = [int(s) for s in args.seeds.split(",")]
     wanted = [(c, s) for s in seeds for c in cell_names(args.cells)]
+    train_only = set()  # (cell, seed): parents trained again only for their post-training cells
     from driftjax.envs.expert import DEMONSTRATOR_VERSION
 
     done = done_cells(read_results(results_path), budget, DEMONSTRATOR_VERSION)
     todo = [(c, s) for c, s in wanted if (c, s) not in done]
     already = len(wanted) - len(todo)
-    # A child cell needs its parent's checkpoint on this machine: retrain the parent (as a
-    # repeat run, recorded but not used by the tables) if it was recorded elsewhere.
+    # A child cell needs its parent's checkpoint on this machine: retrain the parent if it
+    # was recorded elsewhere, by default for training only (its rows are in the results; a
+    # second evaluation would cost ~300 s of a session's card and count for nothing in the
+    # tables), with --evaluate-parents as a repeat run (recorded, not tabulated).
     for c, s in list(todo):
         parent = CELLS[c].parent
         parent_dir = parent and run_dir(runs_dir, budget, parent, s)
         if parent and (parent, s) not in todo and not (is_trained(parent_dir, budget)
                                                        and demonstrator_of(parent_dir) == DEMONSTRATOR_VERSION):
             todo.insert(0, (parent, s))
+            if not args.evaluate_parents:
+                train_only.add((parent, s))
     # Parents first (others wait on them), then by seed, so a partial run completes seeds.
     todo.sort(key=lambda cs: (cs[1], CELLS[cs[0]].parent is not None))
-    print(plan_line(budget, len(wanted), already, len(todo), args.jobs, results_path), flush=True)
+    print(plan_line(budget, len(wanted), already, len(todo), args.jobs, results_path, args.evaluate_parents),
+          flush=True)
     if not todo:
         return 0
     t_start = time.time()
@@ -722,14 +740,15 @@ def run_grid(args) -> int:
 
     ahead = CompileAhead(budget, runs_dir, env, args.jobs, t_start) if args.compile_ahead else None
     try:
-        return _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahead)
+        return _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahead, train_only)
     finally:
         if ahead is not None:
             ahead.close()
 
 
-def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahead) -> int:
-    """`run_grid`'s loop: the demo dataset, then the cells, ``args.jobs`` at a time."""
+def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahead, train_only) -> int:
+    """`run_grid`'s loop: the demo dataset, then the cells, ``args.jobs`` at a time; the
+    (cell, seed) pairs in ``train_only`` are trained and not evaluated."""
     budget = args.budget
     logs = runs_dir / "logs"
     for c, s in todo:  # a request left by an earlier run is not this run's (one made from here on is)
@@ -789,7 +808,11 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
                 continue
             running.remove(job)
             took = time.time() - job.started
-            if rc == 0 and job.out_json.is_file():
+            if rc == 0 and job.out_json.is_file() and not job.evaluates:  # shorter than a cell: no estimate
+                finished.add((job.cell, job.seed))
+                print(f"[{elapsed:5.0f}s] trained {job.cell} s{job.seed} in {took:.0f} s for its post-training cells "
+                      "(not evaluated: its rows are recorded already)", flush=True)
+            elif rc == 0 and job.out_json.is_file():
                 records = json.loads(job.out_json.read_text())
                 if (job.cell, job.seed) in done:
                     for r in records:
@@ -806,7 +829,7 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
         if deadline_s and len(running) > 1:  # cut what would keep the others from ending in time
             progress = []
             for job in running:
-                tail = args.eval_estimate_s * len(CELLS[job.cell].rows)
+                tail = args.eval_estimate_s * len(CELLS[job.cell].rows) if job.evaluates else 0.0
                 if not CELLS[job.cell].trains:  # the random floor only evaluates
                     progress.append((0, 0.0, tail))
                 elif (p := training_progress(job.log)) is None:
@@ -849,12 +872,15 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
             out_json.unlink(missing_ok=True)
             log = logs / f"{budget}-{c}-s{s}.log"
             videos = args.videos if c in args.video_cells.split(",") and s == seeds[0] else 0
+            evaluates = (c, s) not in train_only
             job = Job(c, s, _spawn(["_cell", "--budget", budget, "--cell", c, "--seed", str(s), "--runs-dir",
                                     str(runs_dir), "--out-json", str(out_json), "--videos", str(videos),
-                                    "--keep-every", str(args.keep_every)], log, env),
-                      time.time(), out_json, log)
+                                    "--keep-every", str(args.keep_every), *([] if evaluates else ["--train-only"])],
+                                   log, env),
+                      time.time(), out_json, log, evaluates)
             running.append(job)
-            print(f"[{time.time() - t_start:5.0f}s] started {c} s{s} (log {log})", flush=True)
+            how = "" if evaluates else " to train only"
+            print(f"[{time.time() - t_start:5.0f}s] started {c} s{s}{how} (log {log})", flush=True)
         if ahead is not None:
             ahead.poll(todo, running)
         if todo and not running and all(
@@ -1103,6 +1129,9 @@ def main(argv=None) -> int:
     r.add_argument("--no-compile-ahead", dest="compile_ahead", action="store_false",
                    help="do not compile the cells' train steps and evaluations ahead in processes of their own "
                         "(beside the dataset's generation and the trainings)")
+    r.add_argument("--evaluate-parents", action="store_true",
+                   help="evaluate a parent trained again for its post-training cells (whose rows are recorded "
+                        "already) and record its rows as repeats; by default it is trained only")
     r.add_argument("--keep-every", type=int, default=0,
                    help="also keep every Nth step's checkpoint (for benchmarks/learning_curve.py; "
                         "~0.9 GB each at `small`)")
@@ -1141,6 +1170,7 @@ def main(argv=None) -> int:
     c.add_argument("--out-json", required=True)
     c.add_argument("--videos", type=int, default=0)
     c.add_argument("--keep-every", type=int, default=0)
+    c.add_argument("--train-only", action="store_true")
     args = ap.parse_args(argv)
     if args.command == "run":
         if args.jobs < 1:
@@ -1160,7 +1190,7 @@ def main(argv=None) -> int:
         child(args.budget, args.cell, args.seed, pathlib.Path(args.runs_dir))
         return 0
     child_cell(args.budget, args.cell, args.seed, pathlib.Path(args.runs_dir), pathlib.Path(args.out_json),
-               videos=args.videos, keep_every=args.keep_every)
+               videos=args.videos, keep_every=args.keep_every, train_only=args.train_only)
     return 0
 
 

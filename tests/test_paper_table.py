@@ -308,8 +308,89 @@ def test_the_plan_line_counts_a_retrained_parent_apart_from_the_cells_wanted():
     the parent again: the opening line once said "-1 already in" for that."""
     line = pt.plan_line("cpu", wanted=4, already=0, to_run=5, jobs=2, results_path="g.jsonl")
     assert line == ("paper grid, budget 'cpu': 4 cells wanted, 0 already in g.jsonl, 5 to run (1 of them a parent "
-                    "trained again for its post-training cells), 2 at a time")
+                    "trained again for its post-training cells, trained only), 2 at a time")
+    evaluated = pt.plan_line("cpu", wanted=4, already=0, to_run=5, jobs=2, results_path="g.jsonl",
+                             parents_evaluated=True)
+    assert "(1 of them a parent trained again for its post-training cells), 2 at a time" in evaluated
     assert "parent" not in pt.plan_line("cpu", wanted=4, already=1, to_run=3, jobs=1, results_path="g.jsonl")
+
+
+def _grid_with_a_recorded_parent(tmp_path, monkeypatch, *flags):
+    """Runs the grid for seed 42's `warm-start` with its `flow` parent recorded already (on
+    another machine: no checkpoint here), on faked processes: flow saves step 10, then its
+    final step 20; warm-start records one row. Returns (rc, the `_cell` processes' argument
+    lists, the cells whose evaluation compiled ahead, the results file's records)."""
+    from driftjax.envs.expert import DEMONSTRATOR_VERSION
+
+    results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
+    recorded = [_record(row, 42, [0.1] * 4, budget="cpu", cell="flow", demonstrator=DEMONSTRATOR_VERSION)
+                for row in ("flow-10", "flow-1")]
+    pt.append_results(results, recorded)
+    monkeypatch.setattr(pt, "data_dir", lambda *a: tmp_path / "no-data")
+    monkeypatch.setattr(pt, "demonstrator_of", lambda run: DEMONSTRATOR_VERSION)
+    cells, warm_evals = [], []
+
+    def fake_spawn(args_list, log, env):
+        kind, opts = args_list[0], dict(zip(args_list[1::2], args_list[2::2]))
+        log.parent.mkdir(parents=True, exist_ok=True)
+        if kind in ("_data", "_precompile"):
+            return subprocess.Popen([sys.executable, "-c", "pass"])
+        if kind == "_warm_eval":
+            warm_evals.append(opts["--cell"])
+            return subprocess.Popen([sys.executable, "-c", "pass"])
+        cells.append(args_list)
+        ckpts = pt.run_dir(runs.resolve(), "cpu", opts["--cell"], 42) / "checkpoints"
+        rows = ("flow-10", "flow-1") if opts["--cell"] == "flow" else ("warm-start",)
+        records = [] if "--train-only" in args_list else [
+            _record(row, 42, [0.2] * 4, budget="cpu", cell=opts["--cell"], demonstrator=DEMONSTRATOR_VERSION)
+            for row in rows]
+        script = (f"import pathlib, time; c = pathlib.Path({str(ckpts)!r}); (c / '10').mkdir(parents=True); "
+                  f"time.sleep(3); (c / '20').mkdir(); pathlib.Path({opts['--out-json']!r}).write_text({json.dumps(records)!r})")
+        return subprocess.Popen([sys.executable, "-c", script])
+
+    monkeypatch.setattr(pt, "_spawn", fake_spawn)
+    rc = pt.main(["run", "--budget", "cpu", "--cells", "warm-start", "--seeds", "42", "--results", str(results),
+                  "--runs-dir", str(runs), "--jobs", "2", *flags])
+    return rc, cells, warm_evals, [json.loads(line) for line in results.read_text().splitlines()]
+
+
+def test_a_parent_trained_again_for_its_post_training_cells_is_not_evaluated_again(tmp_path, monkeypatch, capsys):
+    """A post-training cell needs its flow parent's checkpoint on the machine, so a session
+    trains the parent again; its rows are recorded already, and evaluating them again would
+    spend ~300 s of the session's card on records the tables ignore. By default the parent
+    only trains (no evaluation compiled ahead for it either); `--evaluate-parents` restores
+    the repeat records."""
+    rc, cells, warm_evals, records = _grid_with_a_recorded_parent(tmp_path, monkeypatch)
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "(1 of them a parent trained again for its post-training cells, trained only)" in out
+    assert [("--train-only" in a, a[a.index("--cell") + 1]) for a in cells] == [(True, "flow"), (False, "warm-start")]
+    assert re.search(r"trained flow s42 in \d+ s for its post-training cells \(not evaluated", out), out
+    assert "flow" not in warm_evals  # the warm-start's evaluation may compile ahead; the parent's never
+    assert [(r["row"], r.get("repeat", False)) for r in records] == [("flow-10", False), ("flow-1", False),
+                                                                     ("warm-start", False)]
+
+
+def test_evaluate_parents_records_the_retrained_parent_as_a_repeat(tmp_path, monkeypatch, capsys):
+    rc, cells, _, records = _grid_with_a_recorded_parent(tmp_path, monkeypatch, "--evaluate-parents")
+    out = capsys.readouterr().out
+    assert rc == 0 and "trained only" not in out, out
+    assert not any("--train-only" in a for a in cells)
+    assert sorted((r["row"], r.get("repeat", False)) for r in records) == sorted(
+        [("flow-10", False), ("flow-1", False), ("flow-10", True), ("flow-1", True), ("warm-start", False)])
+
+
+def test_a_train_only_cell_trains_and_writes_no_records(tmp_path, monkeypatch, capsys):
+    import driftjax.evaluate
+    import driftjax.train
+
+    calls = []
+    monkeypatch.setattr(driftjax.train, "train", lambda config, resume=False: calls.append(resume) or {"metrics": {}})
+    monkeypatch.setattr(driftjax.evaluate, "evaluate_run", lambda *a, **k: pytest.fail("a train-only cell evaluated"))
+    out = tmp_path / "cell.json"
+    pt.child_cell("cpu", "flow", 42, tmp_path / "runs", out, train_only=True)
+    assert calls == [False] and json.loads(out.read_text()) == []
+    assert "trained only, in" in capsys.readouterr().out
 
 
 def test_a_gpu_session_cut_names_its_cells_and_seeds_and_a_deadline_its_seconds(tmp_path):
@@ -561,3 +642,16 @@ def test_a_gpu_session_watch_packs_its_files_before_a_reader_can_stop_it(tmp_pat
     assert done.stdout.startswith("watch: budget")
     with tarfile.open(out / "session.tgz") as tar:
         assert any(name.endswith("session/session.log") for name in tar.getnames())
+
+
+def test_a_gpu_session_watch_reports_the_compilation_caches_size(tmp_path):
+    """Whether a session's compiled programs could be carried to the next machine (64 MiB a
+    call) is read from what a watch prints: the cache's entries, total and largest sizes."""
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    for name, size in (("small", 300), ("large", 5000)):
+        (cache / name).write_bytes(b"x" * size)
+    out = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_session.sh"), "watch", "0"], capture_output=True,
+                         text=True, check=True, env={**{k: v for k, v in os.environ.items() if k != "OUT"},
+                                                     "LOG": str(tmp_path / "log"), "DRIFTJAX_JAX_CACHE": str(cache)})
+    assert f"compilation cache {cache}: 2 entries," in out.stdout and "largest (bytes): 5000 300" in out.stdout
