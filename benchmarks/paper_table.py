@@ -23,7 +23,10 @@ plays the flow-pretrained pi0.5, then
   * warm-start: the flow expert kept and trained with the drifting objective,
   * expert-only: fresh expert, backbone frozen.
 Every cell trains for the budget's steps, so a post-trained cell has seen twice the steps
-of a from-scratch one; the tables say so.
+of a from-scratch one; the tables say so. A post-trained cell needs its parent's final
+checkpoint on this machine: when the parent's rows are recorded already (on another
+machine), the grid trains the parent again first, for training only (`--evaluate-parents`:
+evaluated too, its rows recorded as repeats that the tables ignore).
 
     # GPU: the grid's budget; finished cells are skipped, so repeat it to continue the grid
     # (benchmarks/gpu_session.sh runs a device session of it detached, with flow's extras)
