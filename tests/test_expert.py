@@ -127,3 +127,49 @@ def test_measure_experts_writes_its_table_and_names_the_demonstrator(tmp_path):
   text = docs.read_text()
   assert "\nold\n" not in text and text.startswith("intro") and text.endswith("rest\n")
   assert f"demonstrator version {ex.DEMONSTRATOR_VERSION}" in text and f"`{result['tasks'][0]['task']}`" in text
+
+
+def test_generate_starts_the_next_batch_before_writing_this_one(monkeypatch, tmp_path):
+  """The demo generation dispatches a batch's MJX rollouts before it writes the previous
+  batch's episodes, so the accelerator simulates while the CPU encodes; the next batch is
+  still chosen from the counts that include the previous one, and every task ends with
+  exactly its episodes."""
+  import driftjax.compile_cache
+  from driftjax.envs import generate as gen
+
+  per_task, batch, steps = 2, 4, 6
+  events, batches = [], []
+
+  def fake_rollout(compiled, fn, tids, inits, keys):
+    i = len(batches)
+    batches.append(np.asarray(tids))
+    events.append(("dispatch", i))
+    succ = np.zeros((steps, batch), bool)
+    succ[2:, [b for b in range(batch) if (i + b) % 3]] = True  # one in three fails
+    frames = {"success": succ, "state": np.full((steps, batch, 8), i, np.float32),
+              "actions": np.zeros((steps, batch, 7), np.float32),
+              "image": np.zeros((steps, batch, 8, 8, 3), np.uint8), "wrist_image": np.zeros((steps, batch, 8, 8, 3), np.uint8)}
+    return None, frames
+
+  class Writer:
+    def add_episode(self, frames, task):
+      events.append(("write", int(frames["state"][0, 0])))
+
+    def close(self):
+      pass
+
+  monkeypatch.setattr(gen, "_make_rollout", lambda *a, **k: None)
+  monkeypatch.setattr(driftjax.compile_cache, "call_compiled", fake_rollout)
+  summary = gen.generate_suite("spatial", per_task, str(tmp_path), image_size=8, batch_size=batch,
+                               writer_factory=lambda _: Writer(), backend="mjx", progress=False)
+  assert summary["kept"] == [per_task] * len(summary["tasks"])
+  assert sum(kind == "write" for kind, _ in events) == per_task * len(summary["tasks"])
+  for i in range(1, len(batches)):  # batch i is on its way before batch i - 1 is written
+    assert events.index(("dispatch", i)) < min(j for j, e in enumerate(events) if e == ("write", i - 1)), events
+  kept = np.zeros(len(summary["tasks"]), int)
+  for i, tids in enumerate(batches):  # and is drawn from the tasks that still needed episodes after it
+    if i:
+      assert all(kept[t] < per_task for t in tids), (i, tids, kept)
+    for b, t in enumerate(tids):
+      if (i + b) % 3 and kept[t] < per_task:
+        kept[t] += 1

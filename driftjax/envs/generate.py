@@ -109,34 +109,57 @@ def generate_suite(suite_name: str, episodes_per_task: int, out: str, *, image_s
   tried = np.zeros(num_tasks, int)
   key = jax.random.key(seed)
   bar = tqdm(total=num_tasks * episodes_per_task, desc=f"{suite_name}", disable=not progress)
-  # Round-robin over tasks in fixed-size batches (one compiled program for the whole suite).
-  for _ in range(max_attempts * int(np.ceil(episodes_per_task * num_tasks / batch_size)) + num_tasks):
+
+  def next_batch():
+    """The next batch's task ids, round-robin over the tasks that still need episodes (one
+    compiled program for the whole suite), or None when every task has its episodes."""
     need = np.maximum(episodes_per_task - kept, 0)
     if need.sum() == 0:
-      break
-    # Over-provision tasks that still need episodes (5% margin for failures).
-    want = np.ceil(need * 1.05).astype(int)
+      return None
+    want = np.ceil(need * 1.05).astype(int)  # over-provision: a 5% margin for failures
     task_ids = np.repeat(np.arange(num_tasks), want)[:batch_size]
     if len(task_ids) < batch_size:
       task_ids = np.concatenate([task_ids, np.resize(task_ids, batch_size - len(task_ids))])
+    return task_ids
+
+  def launch(task_ids):
+    """Starts a batch's episodes; returns a thunk that gives their trajectory (T, B, ...) on
+    the host. MJX is dispatched now and runs on the accelerator while the caller writes the
+    previous batch; MuJoCo C runs when the thunk is called."""
+    nonlocal key
     key, k1, k2 = jax.random.split(key, 3)
     tids = jnp.asarray(task_ids, jnp.int32)
     inits = sample(jax.random.split(k1, batch_size), tids)
     if backend == "c":
       from driftjax.envs import cpu_sim
 
-      traj = cpu_sim.expert_episodes_c(suite, task_ids, jax.tree.map(np.asarray, inits), k2)
-    else:
-      _, traj = call_compiled(compiled_rollout, rollout, tids, inits, jax.random.split(k2, batch_size))
-      traj = jax.device_get(traj)
+      return lambda: cpu_sim.expert_episodes_c(suite, task_ids, jax.tree.map(np.asarray, inits), k2)
+    _, traj = call_compiled(compiled_rollout, rollout, tids, inits, jax.random.split(k2, batch_size))
+    return lambda: jax.device_get(traj)
+
+  max_batches = max_attempts * int(np.ceil(episodes_per_task * num_tasks / batch_size)) + num_tasks
+  task_ids = next_batch()
+  running = launch(task_ids) if task_ids is not None and max_batches > 0 else None
+  launched = int(running is not None)
+  while running is not None:
+    traj, running = running(), None  # drops the batch's device buffers once on the host
+    keep = []
     for b, frames in episodes_from_traj(traj):
       t = int(task_ids[b])
-      if kept[t] >= episodes_per_task:
-        continue
-      writer.add_episode(frames, task=suite.tasks[t].instruction)
-      kept[t] += 1
-      bar.update(1)
+      if kept[t] < episodes_per_task:
+        keep.append((t, frames))
+        kept[t] += 1
     np.add.at(tried, task_ids, 1)
+    # The next batch depends on the counts alone, not on the writing: start it first, so the
+    # accelerator simulates it while the CPU encodes this one (the same batches, keys and
+    # episodes, in the same order, as one batch after the other).
+    task_ids = next_batch() if launched < max_batches else None
+    if task_ids is not None:
+      running = launch(task_ids)
+      launched += 1
+    for t, frames in keep:
+      writer.add_episode(frames, task=suite.tasks[t].instruction)
+      bar.update(1)
   bar.close()
   writer.close()
   return {"suite": suite_name, "tasks": [t.name for t in suite.tasks], "kept": kept.tolist(),
