@@ -918,8 +918,9 @@ def fmt_pct(values: list[float]) -> str:
 def aggregate(records: list[dict], budget: str, demonstrator: int | None = None) -> dict[str, dict]:
     """Per row: seeds, per suite/overall the list of success rates (one per seed),
     "raised": the overall rate of episodes that raised the task's object (seeds whose record
-    has it; results from before the milestone existed lack it), and "diagnostics": the
-    chunk-diagnostics reports of the seeds whose record has one.
+    has it; results from before the milestone existed lack it), "counts": per seed the
+    overall episode counts (`episode_counts`), and "diagnostics": the chunk-diagnostics
+    reports of the seeds whose record has one.
 
     The first record of a (row, seed) counts; repeats (a parent retrained on another
     machine so its children could start) are ignored. ``demonstrator``: only records whose
@@ -933,12 +934,13 @@ def aggregate(records: list[dict], budget: str, demonstrator: int | None = None)
         if demonstrator is not None and record_demonstrator(r) != demonstrator:
             continue
         seen.add((r["row"], r["seed"]))
-        entry = rows.setdefault(r["row"], {"seeds": [], "nfe": r["nfe"], "overall": [], "raised": [],
+        entry = rows.setdefault(r["row"], {"seeds": [], "nfe": r["nfe"], "overall": [], "raised": [], "counts": {},
                                            "devices": set(), "diagnostics": [], **{s: [] for s in SUITES}})
         if r.get("chunk_diagnostics"):
             entry["diagnostics"].append({**r["chunk_diagnostics"], "seed": r["seed"]})
         entry["seeds"].append(r["seed"])
         entry["overall"].append(r["overall"]["rate"])
+        entry["counts"][r["seed"]] = episode_counts(r["overall"])
         if "raised" in r["overall"]:
             entry["raised"].append(r["overall"]["raised"] / r["overall"]["episodes"])
         entry["devices"].add(r["device"])
@@ -946,6 +948,63 @@ def aggregate(records: list[dict], budget: str, demonstrator: int | None = None)
             if s in r["suites"]:
                 entry[s].append(r["suites"][s]["rate"])
     return rows
+
+
+MILESTONE_COUNTS = ("successes", "moved", "raised")
+
+
+def episode_counts(overall: dict) -> dict:
+    """A record's overall counts: episodes and each of ``MILESTONE_COUNTS`` (None where the
+    record predates the milestone; successes from the rate when only it is kept)."""
+    counts = {"episodes": overall["episodes"], **{k: overall.get(k) for k in MILESTONE_COUNTS}}
+    if counts["successes"] is None:
+        counts["successes"] = round(overall["rate"] * overall["episodes"])
+    return counts
+
+
+# The paper's claims (Sec. V-D), each as (claim, the row it says does better, the other row).
+CLAIMS = (
+    ("1. one-step PDTD matches or beats 10-step flow", "drift-pdtd", "flow-10"),
+    ("2. one-step flow loses a lot to 10-step flow", "flow-10", "flow-1"),
+    ("3. PDTD beats chunk-wise drifting", "drift-pdtd", "drift-chunk"),
+    ("3. PDTD beats step-wise drifting", "drift-pdtd", "drift-step"),
+    ("4. a fresh expert beats a warm-started one", "post-fresh", "warm-start"),
+    ("5. the joint update beats a frozen backbone", "post-fresh", "expert-only"),
+)
+Z_CRITICAL = 1.96  # two-sided 5 %
+
+
+def claims_table(agg: dict) -> str:
+    """Markdown: each of ``CLAIMS`` tested on the seeds both of its rows have, their episodes
+    pooled: per milestone the two counts and z, the two-proportion z of the row the paper
+    says does better against the other (positive: the paper's way round), and a verdict on
+    success: holds (z >= 1.96), reversed (z <= -1.96) or level."""
+    from cpu_study import two_proportion_z  # benchmarks/cpu_study.py, the CPU studies' z-tests
+
+    by_name = rows_by_name()
+    head = "| claim | rows (better : other) | seeds | " + " | ".join(MILESTONE_COUNTS) + " | on success |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for claim, better, other in CLAIMS:
+        rows = f"{by_name[better].label} : {by_name[other].label}"
+        seeds = sorted(set(agg.get(better, {}).get("counts", {})) & set(agg.get(other, {}).get("counts", {})))
+        if not seeds:
+            lines.append(f"| {claim} | {rows} | none yet | " + " | ".join("—" for _ in MILESTONE_COUNTS) + " | — |")
+            continue
+        cells, verdict = [], "—"
+        for k in MILESTONE_COUNTS:
+            a = [agg[better]["counts"][s] for s in seeds]
+            b = [agg[other]["counts"][s] for s in seeds]
+            if any(c[k] is None for c in a + b):
+                cells.append("—")
+                continue
+            hits_a, n_a = sum(c[k] for c in a), sum(c["episodes"] for c in a)
+            hits_b, n_b = sum(c[k] for c in b), sum(c["episodes"] for c in b)
+            z = two_proportion_z(hits_a, n_a, hits_b, n_b)
+            cells.append(f"{hits_a} : {hits_b} of {n_a} (z = {z:+.1f})".replace("-", "−"))
+            if k == "successes":
+                verdict = "holds" if z >= Z_CRITICAL else "reversed" if z <= -Z_CRITICAL else "level"
+        lines.append(f"| {claim} | {rows} | {','.join(map(str, seeds))} | " + " | ".join(cells) + f" | {verdict} |")
+    return "\n".join(lines)
 
 
 def latency_ms(latency: dict | None, key: str) -> str:
@@ -1094,6 +1153,9 @@ def make_tables(args) -> int:
         "of the same seed and train the same number of steps again",
         markdown_table(agg, ABLATION_ROWS, latency),
         lat_line,
+        "### The claims, tested (each claim's two rows on the seeds both have, episodes pooled; z: two-proportion, "
+        "positive where the paper's row does better)",
+        claims_table(agg),
         f"![overall success per method]({os.path.relpath(chart, out.resolve().parent)})",
         *diag_section,
     ])

@@ -655,3 +655,28 @@ def test_a_gpu_session_watch_reports_the_compilation_caches_size(tmp_path):
                          text=True, check=True, env={**{k: v for k, v in os.environ.items() if k != "OUT"},
                                                      "LOG": str(tmp_path / "log"), "DRIFTJAX_JAX_CACHE": str(cache)})
     assert f"compilation cache {cache}: 2 entries," in out.stdout and "largest (bytes): 5000 300" in out.stdout
+
+
+def test_the_claims_table_pools_the_seeds_both_rows_have_and_gives_the_papers_sign():
+    """Each claim is tested on the seeds both of its rows have, their episodes pooled, with
+    z positive where the paper's row does better; a record that predates a milestone leaves
+    that milestone's cell blank, not a count of zeros."""
+    def rec(row, seed, successes, moved, raised=None):
+        overall = {"rate": successes / 400, "episodes": 400, "successes": successes, "moved": moved}
+        if raised is not None:
+            overall["raised"] = raised
+        return {"budget": "gpu", "cell": row, "row": row, "seed": seed, "nfe": 1, "device": "gpu", "suites": {},
+                "overall": overall}
+
+    records = [rec("drift-pdtd", 42, 6, 150, 41), rec("flow-10", 42, 13, 190, 35),
+               rec("drift-pdtd", 43, 40, 200, 90),  # flow-10 has no seed 43: left out of claim 1
+               rec("drift-step", 42, 41, 202), rec("drift-chunk", 42, 0, 60, 5)]
+    table = pt.claims_table(pt.aggregate(records, "gpu"))
+    rows = {line.split(" | ")[0].lstrip("| ") + line.split(" | ")[1]: line for line in table.splitlines()[2:]}
+    claim1 = next(line for key, line in rows.items() if key.startswith("1."))
+    assert "| 42 | 6 : 13 of 400 (z = −1.6) | 150 : 190 of 400 (z = −2.9) | 41 : 35 of 400 (z = +0.7) | level |" in claim1
+    chunk = next(line for key, line in rows.items() if "chunk-wise" in key)
+    assert chunk.endswith("6 : 0 of 400 (z = +2.5) | 150 : 60 of 400 (z = +7.2) | 41 : 5 of 400 (z = +5.5) | holds |"), chunk
+    step = next(line for key, line in rows.items() if "step-wise" in key)
+    assert "6 : 41 of 400 (z = −5.3)" in step and step.endswith("| — | reversed |")  # drift-step lacks raised
+    assert sum("| none yet |" in line for line in rows.values()) == 3  # flow-1, both post-training claims
