@@ -13,8 +13,8 @@ to a JSONL file, so the grid fills up across several GPU sessions. Each trained 
 carries benchmarks/chunk_diagnostics.py's report on the cell's final checkpoint (per action
 channel: amplitude, mode coverage, the instruction's effect). `table` then assembles the
 Markdown tables (per suite and overall, mean ± sample std over seeds, NFE and latency
-columns; the diagnostics' per-channel figures per method) into docs/results.md and draws
-the bar chart.
+columns; the paper's claims tested on the pooled episodes, with z scores; the diagnostics'
+per-channel figures per method) into docs/results.md and draws the bar chart.
 
 The post-training cells follow the paper (Sec. IV-A, V-D): the `flow` run of the same seed
 plays the flow-pretrained pi0.5, then
