@@ -731,8 +731,10 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
                 print(f"cannot run {c} s{s}: no checkpoint of its parent {CELLS[c].parent}", flush=True)
             break
         time.sleep(2)
-    print(f"[{time.time() - t_start:5.0f}s] finished {len(finished)} cells, {len(failed)} failed or cut; results in "
-          f"{results_path}", flush=True)
+    parents = len(finished & train_only)
+    also = f" (and trained {parents} parent{'s' * (parents > 1)} only)" if parents else ""
+    print(f"[{time.time() - t_start:5.0f}s] finished {len(finished) - parents} cells{also}, {len(failed)} failed or cut; "
+          f"results in {results_path}", flush=True)
     return 0 if not failed else 1
 
 
