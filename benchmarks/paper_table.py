@@ -733,7 +733,8 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
         time.sleep(2)
     parents = len(finished & train_only)
     also = f" (and trained {parents} parent{'s' * (parents > 1)} only)" if parents else ""
-    print(f"[{time.time() - t_start:5.0f}s] finished {len(finished) - parents} cells{also}, {len(failed)} failed or cut; "
+    cells = len(finished) - parents
+    print(f"[{time.time() - t_start:5.0f}s] finished {cells} cell{'s' * (cells != 1)}{also}, {len(failed)} failed or cut; "
           f"results in {results_path}", flush=True)
     return 0 if not failed else 1
 

@@ -366,7 +366,7 @@ def test_a_parent_trained_again_for_its_post_training_cells_is_not_evaluated_aga
     assert "(1 of them a parent trained again for its post-training cells, trained only)" in out
     assert [("--train-only" in a, a[a.index("--cell") + 1]) for a in cells] == [(True, "flow"), (False, "warm-start")]
     assert re.search(r"trained flow s42 in \d+ s for its post-training cells \(not evaluated", out), out
-    assert "finished 1 cells (and trained 1 parent only), 0 failed or cut" in out
+    assert "finished 1 cell (and trained 1 parent only), 0 failed or cut" in out
     assert "flow" not in warm_evals  # the warm-start's evaluation may compile ahead; the parent's never
     assert [(r["row"], r.get("repeat", False)) for r in records] == [("flow-10", False), ("flow-1", False),
                                                                      ("warm-start", False)]
