@@ -76,24 +76,16 @@ def episode_counts(overall: dict) -> dict:
     return counts
 
 
-# The paper's claims (Sec. V-D), each as (claim, the row it says does better, the other row).
-CLAIMS = (
-    ("1. one-step PDTD matches or beats 10-step flow", "drift-pdtd", "flow-10"),
-    ("2. one-step flow loses a lot to 10-step flow", "flow-10", "flow-1"),
-    ("3. PDTD beats chunk-wise drifting", "drift-pdtd", "drift-chunk"),
-    ("3. PDTD beats step-wise drifting", "drift-pdtd", "drift-step"),
-    ("4. a fresh expert beats a warm-started one", "post-fresh", "warm-start"),
-    ("5. the joint update beats a frozen backbone", "post-fresh", "expert-only"),
-)
 Z_CRITICAL = 1.96  # two-sided 5 %
 
 
 def claims_table(agg: dict) -> str:
-    """Markdown: each of ``CLAIMS`` tested on the seeds both of its rows have, their episodes
+    """Markdown: each of the paper's claims (`cpu_study.CLAIMS`: the claim, the row it says
+    does better, the other row) tested on the seeds both of its rows have, their episodes
     pooled: per milestone the two counts and z, the two-proportion z of the row the paper
     says does better against the other (positive: the paper's way round), and a verdict on
     success: holds (z >= 1.96), reversed (z <= -1.96) or level."""
-    from cpu_study import two_proportion_z  # benchmarks/cpu_study.py, the CPU studies' z-tests
+    from cpu_study import CLAIMS, two_proportion_z  # benchmarks/cpu_study.py: the CPU studies test the same claims
 
     by_name = rows_by_name()
     head = "| claim | rows (better : other) | seeds | " + " | ".join(MILESTONE_COUNTS) + " | on success |"

@@ -73,7 +73,7 @@ from grid_cells import (  # noqa: F401
     ABLATION_ROWS, BUDGETS, CELLS, DATA_SEED, DIAGNOSTICS, MAIN_ROWS, SEEDS, SUITES, Cell, Row, append_results,
     budget_suites, cell_names, done_cells, read_results, record_demonstrator)
 from grid_tables import (  # noqa: F401
-    BEGIN, CLAIMS, DIAGNOSTIC_FIGURES, END, MILESTONE_COUNTS, aggregate, bar_chart, claims_table,
+    BEGIN, DIAGNOSTIC_FIGURES, END, MILESTONE_COUNTS, aggregate, bar_chart, claims_table,
     diagnostics_tables, episode_counts, fmt_pct, latency_ms, make_tables, markdown_table, mean_std, rows_by_name)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

@@ -674,7 +674,7 @@ def test_the_claims_table_pools_the_seeds_both_rows_have_and_gives_the_papers_si
                rec("drift-step", 42, 41, 202), rec("drift-chunk", 42, 0, 60, 5)]
     table = pt.claims_table(pt.aggregate(records, "gpu"))
     rows = {line.split(" | ")[0].lstrip("| ") + line.split(" | ")[1]: line for line in table.splitlines()[2:]}
-    claim1 = next(line for key, line in rows.items() if key.startswith("1."))
+    claim1 = next(line for key, line in rows.items() if key.startswith("1:"))
     assert "| 42 | 6 : 13 of 400 (z = −1.6) | 150 : 190 of 400 (z = −2.9) | 41 : 35 of 400 (z = +0.7) | level |" in claim1
     chunk = next(line for key, line in rows.items() if "chunk-wise" in key)
     assert chunk.endswith("6 : 0 of 400 (z = +2.5) | 150 : 60 of 400 (z = +7.2) | 41 : 5 of 400 (z = +5.5) | holds |"), chunk
