@@ -650,17 +650,17 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
                 continue
             running.remove(job)
             took = time.time() - job.started
-            if rc == 0 and job.out_json.is_file() and not job.evaluates:  # shorter than a cell: no estimate
+            if rc == 0 and job.out_json.is_file():
                 finished.add((job.cell, job.seed))
-                print(f"[{elapsed:5.0f}s] trained {job.cell} s{job.seed} in {took:.0f} s for its post-training cells "
-                      "(not evaluated: its rows are recorded already)", flush=True)
-            elif rc == 0 and job.out_json.is_file():
+                if not job.evaluates:  # shorter than a cell: it sets no estimate
+                    print(f"[{elapsed:5.0f}s] trained {job.cell} s{job.seed} in {took:.0f} s for its post-training "
+                          "cells (not evaluated: its rows are recorded already)", flush=True)
+                    continue
                 records = json.loads(job.out_json.read_text())
                 if (job.cell, job.seed) in done:
                     for r in records:
                         r["repeat"] = True
                 append_results(results_path, records)
-                finished.add((job.cell, job.seed))
                 estimate = max(estimate, took)  # the slowest cell seen (or the given estimate)
                 rates = ", ".join(f"{r['row']} {100 * r['overall']['rate']:.1f}%" for r in records)
                 print(f"[{elapsed:5.0f}s] done {job.cell} s{job.seed} in {took:.0f} s: {rates}", flush=True)
