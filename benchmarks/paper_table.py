@@ -610,10 +610,12 @@ def _schedule(args, todo, done, seeds, results_path, runs_dir, env, t_start, ahe
         data_log = logs / f"data-{budget}.log"
         print(f"[{0:5.0f}s] demo dataset {data_dir(runs_dir, budget)} (log {data_log})", flush=True)
         proc = _spawn(["_data", "--budget", budget, "--runs-dir", str(runs_dir)], data_log, env)
+        generation_compiled = False  # once its log says so, it is not read again
         while proc.poll() is None:
             follow_deadline()
             if ahead is not None:
-                ahead.poll(todo, [], hold_train_steps=not dataset_compiled(data_log))
+                generation_compiled = generation_compiled or dataset_compiled(data_log)
+                ahead.poll(todo, [], hold_train_steps=not generation_compiled)
             time.sleep(2)
         if proc.returncode != 0:
             print(f"dataset generation failed:\n{_tail(data_log)}", file=sys.stderr)
