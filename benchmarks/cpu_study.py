@@ -121,6 +121,11 @@ STUDIES = {
 # The paper's claims as (claim, policy expected better, policy expected worse).
 CLAIMS = (
     ("1: one-step PDTD matches or beats flow-10", "drift-pdtd", "flow-10"),
+    # The paper's DriftingVLA is post-trained from a trained flow policy (Sec. IV-A), so
+    # claim 1 is also tested on that recipe, and against the one-step flow it starts from
+    # (Table III (b): 98.32 against 94.02).
+    ("1: post-trained from flow (the paper's recipe), PDTD matches or beats flow-10", "post-fresh", "flow-10"),
+    ("1: post-training with PDTD beats one step of the flow it starts from", "post-fresh", "flow-1"),
     ("2: naive one-step flow loses to flow-10", "flow-10", "flow-1"),
     ("3: PDTD beats chunk-wise drifting", "drift-pdtd", "drift-chunk"),
     ("3: PDTD beats step-wise drifting", "drift-pdtd", "drift-step"),

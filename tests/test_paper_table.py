@@ -680,4 +680,5 @@ def test_the_claims_table_pools_the_seeds_both_rows_have_and_gives_the_papers_si
     assert chunk.endswith("6 : 0 of 400 (z = +2.5) | 150 : 60 of 400 (z = +7.2) | 41 : 5 of 400 (z = +5.5) | holds |"), chunk
     step = next(line for key, line in rows.items() if "step-wise" in key)
     assert "6 : 41 of 400 (z = −5.3)" in step and step.endswith("| — | reversed |")  # drift-step lacks raised
-    assert sum("| none yet |" in line for line in rows.values()) == 3  # flow-1, both post-training claims
+    # flow-1's claim, and the four with post-fresh: none has both of its rows here
+    assert sum("| none yet |" in line for line in rows.values()) == 5
