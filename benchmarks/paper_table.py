@@ -335,8 +335,9 @@ def _spawn(args_list: list[str], log: pathlib.Path, env: dict) -> subprocess.Pop
 
 
 def dataset_compiled(data_log: pathlib.Path) -> bool:
-    """Whether the demo dataset's process says its MJX generation rollouts are compiled (the
-    generation that follows runs on the card for ~125 s at `gpu-pilot`, the CPU free).
+    """Whether the demo dataset's process says all its MJX generation rollouts are compiled
+    (the generation left then runs on the card, the CPU free; since session 41 the first
+    suites are generated while the last ones still compile).
     The grid holds the train steps' compiles back until then or until that process ends:
     session 39 ran two beside the dataset's own compile, which took 167 s instead of
     100-119, theirs 110 s instead of 54, and the dataset was ready 100 s later than before.

@@ -50,35 +50,39 @@ def persistent_cache_hits() -> int:
     return _cache_hits
 
 
-def compile_in_parallel(jobs, *, max_workers: int | None = None) -> list:
-    """Compiles several jitted programs side by side; returns their executables.
+def start_compiles(jobs, *, max_workers: int | None = None) -> list[concurrent.futures.Future]:
+    """Starts compiling several jitted programs side by side and returns at once.
 
     ``jobs``: ``(jitted_fn, example_args)`` pairs. XLA releases the GIL while it compiles, so
     programs that each take tens of seconds (an MJX suite's rollout scan) compile together
-    on a many-core host instead of one after another. Each result is the ahead-of-time
-    ``Compiled`` executable (call it with arguments of the example's shapes and dtypes) or
-    ``None`` where lowering or compiling failed: that is reported as a warning, and the
-    caller falls back to the ordinary jitted call, which raises the real error. The
-    persistent cache, when on, stores them as usual.
+    on a many-core host instead of one after another, and the caller can run the first
+    program while the others still compile. One future per job; its result is the
+    ahead-of-time ``Compiled`` executable (call it with arguments of the example's shapes
+    and dtypes) or ``None`` where lowering or compiling failed: that is reported as a
+    warning, and the caller falls back to the ordinary jitted call, which raises the real
+    error. The persistent cache, when on, stores them as usual.
     """
+
+    def compile_one(fn, args):
+        try:
+            return fn.lower(*args).compile()
+        except Exception as err:  # noqa: BLE001 - an optimization must not change behaviour
+            warnings.warn(f"ahead-of-time compile skipped: {type(err).__name__}: {err}", RuntimeWarning,
+                          stacklevel=2)
+            return None
+
     jobs = list(jobs)
     if not jobs:
         return []
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers or len(jobs))
+    futures = [pool.submit(compile_one, fn, args) for fn, args in jobs]
+    pool.shutdown(wait=False)  # the submitted compiles run on; the threads end with them
+    return futures
 
-    def compile_one(job):
-        fn, args = job
-        return fn.lower(*args).compile()
 
-    results = []
-    with concurrent.futures.ThreadPoolExecutor(max_workers or len(jobs)) as pool:
-        for future in [pool.submit(compile_one, job) for job in jobs]:
-            try:
-                results.append(future.result())
-            except Exception as err:  # noqa: BLE001 - an optimization must not change behaviour
-                warnings.warn(f"ahead-of-time compile skipped: {type(err).__name__}: {err}", RuntimeWarning,
-                              stacklevel=2)
-                results.append(None)
-    return results
+def compile_in_parallel(jobs, *, max_workers: int | None = None) -> list:
+    """``start_compiles``, waited for: the executables (or ``None``), in the jobs' order."""
+    return [future.result() for future in start_compiles(jobs, max_workers=max_workers)]
 
 
 def call_compiled(compiled, fallback, *args):

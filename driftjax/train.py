@@ -8,6 +8,7 @@ hosts (see `driftjax.sharding`).
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import math
@@ -15,6 +16,7 @@ import os
 import pathlib
 import sys
 import tempfile
+import threading
 import time
 from typing import Any
 
@@ -399,31 +401,44 @@ def warn_if_other_demonstrator(path: pathlib.Path) -> str | None:
     return message
 
 
-# What `_generate_demos` prints once the MJX rollouts of several suites are compiled (the
-# generation itself then runs on the accelerator): benchmarks/paper_table.py holds its own
-# compiles back until then, so they do not share the CPU with this one.
+# What `_generate_demos` prints once the MJX rollouts of all its suites are compiled (the
+# rest of the generation then runs on the accelerator): benchmarks/paper_table.py holds its
+# own compiles back until then, so they do not share the CPU with these.
 GENERATION_COMPILED = "compiled the generation rollouts"
 
 
 def _generate_demos(config, root: pathlib.Path, suites: tuple, image_size: int, backend: str) -> None:
-    """Writes the scripted demonstrations of ``suites`` into one LeRobot dataset at ``root``."""
+    """Writes the scripted demonstrations of ``suites`` into one LeRobot dataset at ``root``.
+
+    With MJX and several suites, their rollouts compile side by side on the host, and each
+    suite is generated as soon as its own rollout is compiled, while the later suites' still
+    compile: the accelerator no longer waits for the slowest compile. The suites are
+    generated and written in their given order, with the same programs, as before.
+    """
     from driftjax.data import LeRobotWriter  # noqa: PLC0415
     from driftjax.envs import generate, tabletop  # noqa: PLC0415 (heavy: MJX)
 
     writer = LeRobotWriter(root, fps=tabletop.CONTROL_HZ, features=generate.features((image_size, image_size)), robot_type="panda",
                            source=generate.source())
     shared = _SharedWriter(writer)
-    compiled = {}
+    compiling = {}
     if backend == "mjx" and len(suites) > 1:
-        print(f"compiling the generation rollouts of {len(suites)} suites side by side ...", flush=True)
+        print(f"compiling the generation rollouts of {len(suites)} suites side by side; each suite is generated "
+              f"once its own is compiled ...", flush=True)
         t0 = time.perf_counter()
-        compiled = generate.compile_generation(suites, image_size)
-        print(f"{GENERATION_COMPILED} of {len(suites)} suites side by side in {time.perf_counter() - t0:.0f} s",
-              flush=True)
+        compiling = generate.start_compiling_generation(suites, image_size)
+
+        def report_when_all_compiled():
+            concurrent.futures.wait(list(compiling.values()))
+            print(f"\n{GENERATION_COMPILED} of {len(suites)} suites side by side in {time.perf_counter() - t0:.0f} s",
+                  flush=True)
+
+        threading.Thread(target=report_when_all_compiled, daemon=True).start()
     for name in suites:
+        compiled = compiling[name].result() if name in compiling else None
         generate.generate_suite(name, config.data.generate_episodes_per_task, str(root), image_size=image_size,
                                 seed=config.seed, writer_factory=lambda _: shared, backend=backend,
-                                compiled_rollout=compiled.get(name))
+                                compiled_rollout=compiled)
     writer.close()
 
 

@@ -165,6 +165,48 @@ def test_a_dataset_of_another_demonstrator_is_used_with_a_warning(tmp_path, caps
     assert capsys.readouterr().out == ""
 
 
+def test_each_suites_demos_are_generated_once_its_own_rollout_is_compiled(tmp_path, monkeypatch, capsys):
+    """MJX demo generation: a suite is generated as soon as its rollout is compiled, while
+    the later suites' still compile; the suites go in their given order, each with its own
+    executable (a failed compile falls back to jit), and the all-compiled line that
+    benchmarks/paper_table.py waits for comes only once every compile is done."""
+    import concurrent.futures
+
+    from driftjax.envs import generate
+
+    suites = ("spatial", "object", "goal")
+    compiles = {name: concurrent.futures.Future() for name in suites}
+    compiles["spatial"].set_result("spatial's rollout")
+    generated = []
+
+    def fake_generate(name, episodes_per_task, out, *, compiled_rollout, **kwargs):
+        generated.append((name, compiled_rollout, sorted(n for n, f in compiles.items() if f.done())))
+        assert train.GENERATION_COMPILED not in capsys.readouterr().out  # some compile still runs
+        later = {"spatial": "object", "object": "goal"}.get(name)
+        if later:  # the next compile ends while this suite is generated; goal's fails
+            compiles[later].set_result(None if later == "goal" else f"{later}'s rollout")
+
+    monkeypatch.setattr(generate, "start_compiling_generation", lambda names, image_size: dict(compiles))
+    monkeypatch.setattr(generate, "generate_suite", fake_generate)
+    monkeypatch.setattr("driftjax.data.LeRobotWriter", lambda *a, **k: _NullWriter())
+    train._generate_demos(_demo_config(tmp_path / "demos"), tmp_path / "demos", suites, 32, "mjx")
+    assert generated == [("spatial", "spatial's rollout", ["spatial"]),
+                         ("object", "object's rollout", ["object", "spatial"]),
+                         ("goal", None, ["goal", "object", "spatial"])]
+    out, deadline = "", time.monotonic() + 10
+    while train.GENERATION_COMPILED not in out and time.monotonic() < deadline:
+        time.sleep(0.01)
+        out += capsys.readouterr().out
+    assert f"{train.GENERATION_COMPILED} of 3 suites side by side in" in out
+
+
+class _NullWriter:
+    closed = False
+
+    def close(self):
+        self.closed = True
+
+
 def test_an_interrupted_generation_leaves_no_dataset_behind(tmp_path, monkeypatch):
     def failing_generate(config, root, suites, image_size, backend):
         (root / "meta").mkdir()

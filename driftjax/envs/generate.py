@@ -46,10 +46,12 @@ def _make_rollout(suite: tt.Suite, num_steps: int, images: bool):
   return jax.jit(lambda t, i, k: ex.rollout(suite, t, i, k, num_steps, images=images))
 
 
-def compile_generation(suite_names, image_size: int, batch_size: int = 50) -> dict:
-  """The generation rollouts of several suites compiled side by side (one thread each):
-  suite name -> executable (or None) for ``generate_suite(..., compiled_rollout=...)``."""
-  from driftjax.compile_cache import compile_in_parallel
+def start_compiling_generation(suite_names, image_size: int, batch_size: int = 50) -> dict:
+  """Starts compiling the generation rollouts of several suites side by side (one thread
+  each) and returns at once: suite name -> future of the executable (``None`` where the
+  compile failed) for ``generate_suite(..., compiled_rollout=...)``. A suite's generation can
+  start on the accelerator while the others still compile on the host."""
+  from driftjax.compile_cache import start_compiles
 
   jobs = []
   for name in suite_names:
@@ -58,7 +60,7 @@ def compile_generation(suite_names, image_size: int, batch_size: int = 50) -> di
     keys = jax.random.split(jax.random.key(0), batch_size)
     inits = jax.jit(jax.vmap(suite.sample_init))(keys, tids)
     jobs.append((_make_rollout(suite, suite.max_steps, images=True), (tids, inits, keys)))
-  return dict(zip(suite_names, compile_in_parallel(jobs)))
+  return dict(zip(suite_names, start_compiles(jobs)))
 
 
 def episodes_from_traj(traj: dict, max_len: int | None = None):
@@ -87,7 +89,7 @@ def generate_suite(suite_name: str, episodes_per_task: int, out: str, *, image_s
 
   ``backend``: "mjx" (one jitted scan per batch; use on GPU) or "c" (MuJoCo C physics with the
   same controller and expert, images from the same JAX ray caster; practical on a small CPU).
-  ``compiled_rollout``: the MJX rollout compiled ahead of time (``compile_generation``).
+  ``compiled_rollout``: the MJX rollout compiled ahead of time (``start_compiling_generation``).
 
   Returns a summary dict: per-task attempted / kept counts.
   """
