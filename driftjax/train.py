@@ -427,6 +427,9 @@ def _generate_demos(config, root: pathlib.Path, suites: tuple, image_size: int, 
               f"once its own is compiled ...", flush=True)
         t0 = time.perf_counter()
         compiling = generate.start_compiling_generation(suites, image_size)
+        for name, future in compiling.items():  # when each is ready, against its generation's start
+            future.add_done_callback(lambda _, name=name: print(
+                f"\n{name}'s generation rollout compiled at {time.perf_counter() - t0:.0f} s", flush=True))
 
         def report_when_all_compiled():
             concurrent.futures.wait(list(compiling.values()))

@@ -177,11 +177,13 @@ def test_each_suites_demos_are_generated_once_its_own_rollout_is_compiled(tmp_pa
     suites = ("spatial", "object", "goal")
     compiles = {name: concurrent.futures.Future() for name in suites}
     compiles["spatial"].set_result("spatial's rollout")
-    generated = []
+    generated, printed = [], []
 
     def fake_generate(name, episodes_per_task, out, *, compiled_rollout, **kwargs):
         generated.append((name, compiled_rollout, sorted(n for n, f in compiles.items() if f.done())))
-        assert train.GENERATION_COMPILED not in capsys.readouterr().out  # some compile still runs
+        printed.append(capsys.readouterr().out)
+        if not all(f.done() for f in compiles.values()):  # some compile still runs
+            assert train.GENERATION_COMPILED not in printed[-1]
         later = {"spatial": "object", "object": "goal"}.get(name)
         if later:  # the next compile ends while this suite is generated; goal's fails
             compiles[later].set_result(None if later == "goal" else f"{later}'s rollout")
@@ -193,11 +195,12 @@ def test_each_suites_demos_are_generated_once_its_own_rollout_is_compiled(tmp_pa
     assert generated == [("spatial", "spatial's rollout", ["spatial"]),
                          ("object", "object's rollout", ["object", "spatial"]),
                          ("goal", None, ["goal", "object", "spatial"])]
-    out, deadline = "", time.monotonic() + 10
+    out, deadline = "".join(printed), time.monotonic() + 10
     while train.GENERATION_COMPILED not in out and time.monotonic() < deadline:
         time.sleep(0.01)
         out += capsys.readouterr().out
     assert f"{train.GENERATION_COMPILED} of 3 suites side by side in" in out
+    assert all(f"{name}'s generation rollout compiled at" in out for name in suites)
 
 
 class _NullWriter:
