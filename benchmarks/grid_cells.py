@@ -68,7 +68,10 @@ CELLS: dict[str, Cell] = {
 }
 
 # Paper Table I (methods, all from the same budget) and Table III (post-training ablation).
-MAIN_ROWS = ("random", "flow-10", "flow-1", "meanflow", "snapflow", "drift-step", "drift-chunk", "drift-pdtd")
+# The paper's DriftingVLA is post-trained from a trained flow policy (Sec. IV-A), so Table I
+# has that row too, beside PDTD trained from scratch as every other method is.
+MAIN_ROWS = ("random", "flow-10", "flow-1", "meanflow", "snapflow", "drift-step", "drift-chunk", "drift-pdtd",
+             "post-fresh")
 ABLATION_ROWS = ("flow-1", "post-fresh", "warm-start", "expert-only")
 
 # A budget: overrides of configs/tabletop.py shared by every cell, and the evaluation size.

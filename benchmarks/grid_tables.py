@@ -253,7 +253,8 @@ def make_tables(args) -> int:
         "Success rate (%), mean ± sample std over seeds. raised: the share of all episodes (%) in which "
         "the task's object was lifted, a progress milestone (docs/evaluate.md); — where a seed was "
         "recorded before the milestone existed.",
-        "### Methods (paper Table I)",
+        "### Methods (paper Table I); every row trained from scratch at the budget, but the last, post-trained "
+        "from the flow run of its seed as the paper's DriftingVLA is (the budget's steps twice over, in all)",
         markdown_table(agg, MAIN_ROWS, latency),
         "### Post-training ablation (paper Table III); post-trained rows start from the flow run "
         "of the same seed and train the same number of steps again",
