@@ -15,6 +15,7 @@ FOLDER_OUT_SCRIPTS = {
     "pdtd_loss": ([], ["_time"]),
     "render_throughput": ([], ["bench_render"]),
     "scaling": ([], ["measure"]),
+    "step_cost": ([], ["step_cost"]),
     "train_throughput": ([], ["measure", "time_steps"]),
 }
 
