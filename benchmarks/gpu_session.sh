@@ -28,7 +28,8 @@
 # CELLS (flow,random), JOBS (2), CURVE (0), CURVE_K (the curves' Euler step counts, "10 1";
 # empty: no curves, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
 # curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
-# pytest -k expression), NOISE0 (1), LOG (runs/session), DEADLINE (seconds from the start:
+# pytest -k expression), NOISE0 (1), LOG (runs/session), RUNS (the grid's runs, datasets and
+# logs: runs/paper), DEADLINE (seconds from the start:
 # 0, none; else `paper_table.py --deadline-s`, which cuts the running cell furthest from
 # done when the cells together would end past it, so the others do: set it to the device
 # time left at the first call less ~120 s, for the machine's start and the last watch;
@@ -46,7 +47,7 @@ LOG=${LOG:-runs/session}
 [[ ${1:-} == watch || ${1:-} == cut || ${1:-} == deadline ]] && [ -z "${BUDGET:-}" ] && [ -f "$LOG/budget" ] && BUDGET=$(cat "$LOG/budget")
 BUDGET=${BUDGET:-gpu-pilot} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=${JOBS:-2}
 CURVE=${CURVE:-0} CURVE_K=${CURVE_K-10 1} CURVE_STEPS=${CURVE_STEPS:-all} NOISE0=${NOISE0:-1}
-GPU_TESTS=${GPU_TESTS:-1} DEADLINE=${DEADLINE:-0}
+GPU_TESTS=${GPU_TESTS:-1} DEADLINE=${DEADLINE:-0} RUNS=${RUNS:-runs/paper}
 mkdir -p "$LOG"
 
 if [ "${1:-}" = watch ]; then
@@ -60,13 +61,18 @@ if [ "${1:-}" = watch ]; then
   # Pack before printing: a reader that stops early (session 39 piped a watch through
   # `head`) kills this script at its next write, and nothing packed after that comes back.
   if [ -n "${OUT:-}" ]; then
-    tar czf "$OUT/session.tgz" "$LOG" $(ls -d runs/paper/logs 2>/dev/null) \
-      $(ls -d runs/paper/"$BUDGET"-*/metrics.jsonl runs/paper/"$BUDGET"-*/eval 2>/dev/null)
+    tar czf "$OUT/session.tgz" "$LOG" $(ls -d "$RUNS"/logs 2>/dev/null) \
+      $(ls -d "$RUNS"/"$BUDGET"-*/metrics.jsonl "$RUNS"/"$BUDGET"-*/eval 2>/dev/null)
   fi
   cat "$LOG/card.txt" "$LOG/session.log" 2>/dev/null
-  for f in "$LOG"/*.log runs/paper/logs/"$BUDGET"-*.log; do
+  for f in "$LOG"/*.log "$RUNS"/logs/"$BUDGET"-*.log; do
     [ -f "$f" ] && { echo "== $f"; grep -v -i "warp\|cuda_timer" "$f" | tail -8; }
   done
+  # The demo dataset's log: its compiles (each suite's and all four's) and each suite's
+  # finished progress bar, without the bars' redraws.
+  data="$RUNS/logs/data-$BUDGET.log"
+  [ -f "$data" ] && { echo "== $data"; tr '\r' '\n' < "$data" | grep -a -i "compil\|not found\|100%|" |
+    grep -v -i "warp\|cuda_timer" | awk '!seen[$0]++' | tail -12; }
   nvidia-smi --query-gpu=name,utilization.gpu,memory.used --format=csv 2>/dev/null
   # How big the compiled programs are (whether carrying some to the next machine would fit
   # the 64 MiB a call carries): entries, total, the largest.
@@ -79,12 +85,12 @@ fi
 
 if [ "${1:-}" = cut ]; then
   [ -n "${2:-}" ] && [ -n "${3:-}" ] || { echo "usage: gpu_session.sh cut CELLS SEEDS (comma-separated)" >&2; exit 2; }
-  exec python3 benchmarks/paper_table.py cut --budget "$BUDGET" --cells "$2" --seeds "$3"
+  exec python3 benchmarks/paper_table.py cut --budget "$BUDGET" --runs-dir "$RUNS" --cells "$2" --seeds "$3"
 fi
 
 if [ "${1:-}" = deadline ]; then
   [ -n "${2:-}" ] || { echo "usage: gpu_session.sh deadline SECONDS_FROM_NOW (0: none)" >&2; exit 2; }
-  exec python3 benchmarks/paper_table.py deadline --budget "$BUDGET" --in-s "$2"
+  exec python3 benchmarks/paper_table.py deadline --budget "$BUDGET" --runs-dir "$RUNS" --in-s "$2"
 fi
 
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
@@ -98,12 +104,12 @@ if [ "$GPU_TESTS" != 0 ]; then
   (python3 -m pytest -q -m gpu ${only[@]+"${only[@]}"} tests/test_expert.py tests/test_evaluate.py > "$LOG/gpu-tests.log" 2>&1 \
     && note "gpu tests passed" || note "gpu tests FAILED") &
 fi
-python3 benchmarks/paper_table.py run --budget "$BUDGET" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" --deadline-s "$DEADLINE" \
+python3 benchmarks/paper_table.py run --budget "$BUDGET" --runs-dir "$RUNS" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" --deadline-s "$DEADLINE" \
   --keep-every "$([ "$CURVE" = 1 ] && [ -n "$CURVE_K" ] && echo 2000 || echo 0)" --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
 GRID=$!
 if [[ ",$CELLS," == *,flow,* || $CELLS == all ]] && { [ "$CURVE" = 1 ] || [ "$NOISE0" = 1 ]; }; then
   first_seed=${SEEDS%%,*}
-  run=runs/paper/$BUDGET-flow-s$first_seed
+  run=$RUNS/$BUDGET-flow-s$first_seed
   read -r final suites episodes < <(python3 -c "import sys; sys.path.insert(0, 'benchmarks'); import paper_table as p; \
 b = p.BUDGETS['$BUDGET']; print(b['overrides']['train.steps'], p.budget_suites('$BUDGET'), b['episodes_per_task'])")
   until [ -d "$run/checkpoints/$final" ] || ! kill -0 $GRID 2>/dev/null; do sleep 5; done

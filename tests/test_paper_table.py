@@ -658,6 +658,38 @@ def test_a_gpu_session_watch_reports_the_compilation_caches_size(tmp_path):
     assert f"compilation cache {cache}: 2 entries," in out.stdout and "largest (bytes): 5000 300" in out.stdout
 
 
+def test_a_gpu_session_watch_shows_the_datasets_compiles_and_finished_suites(tmp_path):
+    """The demo dataset's log is read from a watch's reply: its compile lines and each
+    suite's finished progress bar, once each, without the bars' redraws or CUDA's noise."""
+    logs = tmp_path / "runs" / "logs"
+    logs.mkdir(parents=True)
+    (logs / "data-gpu-pilot.log").write_text(
+        "dataset d not found: generating 20 demos per task\n"
+        "compiling the generation rollouts of 2 suites side by side; each suite is generated once its own is compiled ...\n"
+        "W1223 cuda_timer.cc:88] Delay kernel timed out\n"
+        "\nspatial's generation rollout compiled at 80 s\n"
+        "spatial:  50%|#####     | 100/200 [00:10<00:10,  9.0it/s]\rspatial: 100%|##########| 200/200 [00:20<00:00,  9.0it/s]"
+        "\rspatial: 100%|##########| 200/200 [00:20<00:00,  8.0it/s]\n"
+        "\nobject's generation rollout compiled at 95 s\n\n"
+        f"{GENERATION_COMPILED} of 2 suites side by side in 95 s\n"
+        "object:  10%|#         | 20/200 [00:03<00:30,  6.0it/s]\robject: 100%|##########| 200/200 [00:50<00:00,  4.0it/s]\n")
+    out = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_session.sh"), "watch", "0"], capture_output=True,
+                         text=True, check=True,
+                         env={**{k: v for k, v in os.environ.items() if k not in ("OUT", "BUDGET")},
+                              "LOG": str(tmp_path / "log"), "RUNS": str(tmp_path / "runs")}).stdout
+    shown = out.split(f"== {logs}/data-gpu-pilot.log\n", 1)[1].splitlines()
+    assert shown[:7] == ["dataset d not found: generating 20 demos per task",
+                         "compiling the generation rollouts of 2 suites side by side; each suite is generated once its "
+                         "own is compiled ...",
+                         "spatial's generation rollout compiled at 80 s",
+                         "spatial: 100%|##########| 200/200 [00:20<00:00,  9.0it/s]",
+                         "spatial: 100%|##########| 200/200 [00:20<00:00,  8.0it/s]",
+                         "object's generation rollout compiled at 95 s",
+                         f"{GENERATION_COMPILED} of 2 suites side by side in 95 s"]
+    assert shown[7] == "object: 100%|##########| 200/200 [00:50<00:00,  4.0it/s]"
+    assert "cuda_timer" not in out and "50%" not in out
+
+
 def test_the_claims_table_pools_the_seeds_both_rows_have_and_gives_the_papers_sign():
     """Each claim is tested on the seeds both of its rows have, their episodes pooled, with
     z positive where the paper's row does better; a record that predates a milestone leaves
