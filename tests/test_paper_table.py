@@ -546,7 +546,10 @@ def test_read_deadline_gives_seconds_from_the_start_none_or_nothing(tmp_path):
 def test_the_dataset_is_compiled_once_its_process_says_so(tmp_path):
     log = tmp_path / "data.log"
     assert not pt.dataset_compiled(log)  # its process has not written a line yet
-    log.write_text(f"dataset x not found: generating ... (mjx physics, 64px) ...\ncompiling the generation rollouts of 4 suites ...\n")
+    log.write_text("dataset x not found: generating ... (mjx physics, 64px) ...\ncompiling the generation rollouts of 4 "
+                   "suites side by side; each suite is generated once its own is compiled ...\n")
+    assert not pt.dataset_compiled(log)
+    log.write_text(log.read_text() + "\nspatial's generation rollout compiled at 80 s\n")  # one suite's: not yet all
     assert not pt.dataset_compiled(log)
     log.write_text(log.read_text() + f"{GENERATION_COMPILED} of 4 suites side by side in 100 s\n")
     assert pt.dataset_compiled(log)
@@ -558,8 +561,6 @@ def test_the_grid_compiles_train_steps_and_evaluations_ahead(tmp_path, monkeypat
     (one per cell name, `--jobs` at a time); each training cell's
     evaluation compiles from its first checkpoint; a failed compile is reported and costs
     nothing else; once one says evaluations run on MuJoCo C, none is compiled again."""
-    import time
-
     results, runs = tmp_path / "grid.jsonl", tmp_path / "runs"
     for name in ("fake-a", "fake-b"):
         monkeypatch.setitem(pt.CELLS, name, dataclasses.replace(pt.CELLS["random"], trains=True))
