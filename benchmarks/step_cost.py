@@ -53,11 +53,9 @@ def step_cost(preset: str, *, siblings: int, batch: int, dtype: str, image_size:
 
     from driftjax import sharding, train
 
-    method_flag = "--config.method="  # training_config sets the method itself: take it out of the rest
-    method = next((a[len(method_flag):] for a in reversed(extra) if a.startswith(method_flag)), "drift")
-    rest = tuple(a for a in extra if not a.startswith(method_flag))
-    config, model_config = training_config(preset, method=method, siblings=siblings, batch=batch, dtype=dtype,
-                                           image_size=image_size, extra=rest)
+    # The variant's flags come after training_config's own, so a `method=...` of its wins.
+    config, model_config = training_config(preset, method="drift", siblings=siblings, batch=batch, dtype=dtype,
+                                           image_size=image_size, extra=extra)
     mesh = sharding.make_mesh(1, devices=[jax.local_devices()[0]])
     parts = train.build_training(config, model_config, mesh)
     state = parts.init_state()
