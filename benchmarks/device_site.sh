@@ -5,9 +5,11 @@
 # the wheels that `../shared/tools/device-wheels` gathers come to about 142 MiB, so they no
 # longer travel as wheels. This installs them here for Python 3.12, drops what no driftjax
 # code path on the GPU machine imports (pyarrow's Flight, S3 and C++ headers and tests,
-# MuJoCo's Studio web viewer and MJX's test models, the Google Cloud clients that only
-# `gs://` paths would use, PyOpenGL for on-screen rendering), strips the libraries' symbol
-# tables and packs the rest with xz: about 48 MiB. Then, at the start of each device command:
+# MuJoCo's Studio web viewer, Filament renderer, interactive viewer, C headers and test
+# models, the packages' own tests, the Google Cloud clients that only `gs://` paths would use,
+# PyOpenGL for on-screen rendering), strips the libraries' symbol tables and packs the rest
+# with xz: about 46 MiB, which leaves room in a call's carry for the compiled programs of
+# benchmarks/carried_programs.py. Then, at the start of each device command:
 #
 #   mkdir -p /tmp/site && tar xJf .whl/site.tar.xz -C /tmp/site \
 #     && export PYTHONPATH=$PWD:/tmp/site || exit
@@ -31,7 +33,12 @@ py312 -m pip install -q --disable-pip-version-check --no-index --no-deps --no-co
     pyarrow/libarrow_flight.so* pyarrow/_flight* pyarrow/libarrow_python_flight* \
     pyarrow/libarrow_s3.so* pyarrow/_s3fs* pyarrow/_pyarrow_cpp_tests* \
     mujoco/experimental mujoco/mjx/test_data OpenGL PyOpenGL* \
+    mujoco/_render_filament* mujoco/mjrf.py mujoco/rendering/filament mujoco/_simulate* \
+    mujoco/include mujoco/testdata \
     cryptography* aiohttp* grpc* grpcio* gcsfs* google_* googleapis*
+  # Tests that ship inside the packages (pytest's own code is in _pytest, not here).
+  find . -name '*_test.py' -delete
+  find . -type d -name tests -prune -exec rm -rf {} +
   # Keep google/protobuf (tensorboardX writes protobuf events); drop the cloud clients.
   find google -mindepth 1 -maxdepth 1 ! -name protobuf -exec rm -rf {} +
   # pip copies a library's symlinks as files: keep the names the extensions link against.
@@ -55,6 +62,15 @@ missing = [m for m in ("flax", "optax", "orbax.checkpoint", "mujoco", "ml_collec
                        "tensorboardX", "google.protobuf", "pytest") if importlib.util.find_spec(m) is None]
 sys.exit(f"device_site: missing {missing}" if missing else 0)
 PY
+# And import what the GPU machine runs, in a Python 3.12 environment with the jax and numpy
+# that machine has (CPU jaxlib here): a pruned file that some import needs fails here.
+venv=${DEVICE_SITE_VENV:-$HOME/.cache/driftjax/device-site-venv}
+[ -x "$venv/bin/python" ] || py312 -m venv "$venv"
+"$venv/bin/python" -m pip install -q --disable-pip-version-check "jax==0.11.2" "numpy==2.5.2"
+PYTHONPATH=$PWD:$site JAX_PLATFORMS=cpu "$venv/bin/python" -c "
+import driftjax.train, driftjax.evaluate, driftjax.envs.generate, driftjax.checkpoint
+import mujoco, mujoco.mjx, flax, optax, orbax.checkpoint, pyarrow.parquet, tensorboardX, PIL.Image, pytest
+print('device_site: the GPU machine\'s imports work')"
 rm -rf .whl && mkdir .whl
 tar cf - -C "$site" . | xz -T2 -9 > .whl/site.tar.xz
 echo "device_site: .whl/site.tar.xz, $(du -m .whl/site.tar.xz | cut -f1) MiB"

@@ -8,6 +8,12 @@
 #   bash benchmarks/gpu_session.sh watch 480   # wait <= 480 s (less when a cell is recorded), print progress, pack into $OUT
 #   bash benchmarks/gpu_session.sh cut drift-chunk 42   # cut cells of the running grid (resumable)
 #   bash benchmarks/gpu_session.sh deadline 1150        # the running grid's deadline: 1150 s from now
+#   bash benchmarks/gpu_session.sh carry-in             # what a start does first (below)
+#
+# It starts by copying the compiled demo-generation programs carried for this card's kind
+# (.jaxcache/<card>/, from `benchmarks/carried_programs.py keep`; the call must name
+# .jaxcache in its carry) into the compilation cache; a watch packs the ones the dataset's
+# generation wrote into $OUT/generation_programs.tar, for `carried_programs.py keep`.
 #
 # What it runs, in order, with every program given an equal slice of the card's memory:
 #   * the GPU tests (tests marked `gpu`), beside the demo dataset's generation;
@@ -29,7 +35,7 @@
 # empty: no curves, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
 # curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
 # pytest -k expression), NOISE0 (1), LOG (runs/session), RUNS (the grid's runs, datasets and
-# logs: runs/paper), DEADLINE (seconds from the start:
+# logs: runs/paper), CARRIED (.jaxcache), DEADLINE (seconds from the start:
 # 0, none; else `paper_table.py --deadline-s`, which cuts the running cell furthest from
 # done when the cells together would end past it, so the others do: set it to the device
 # time left at the first call less ~120 s, for the machine's start and the last watch;
@@ -49,6 +55,24 @@ BUDGET=${BUDGET:-gpu-pilot} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=
 CURVE=${CURVE:-0} CURVE_K=${CURVE_K-10 1} CURVE_STEPS=${CURVE_STEPS:-all} NOISE0=${NOISE0:-1}
 GPU_TESTS=${GPU_TESTS:-1} DEADLINE=${DEADLINE:-0} RUNS=${RUNS:-runs/paper}
 mkdir -p "$LOG"
+cache=${DRIFTJAX_JAX_CACHE:-$HOME/.cache/driftjax/jax}
+# The card's name as a folder name ("NVIDIA_H100_80GB_HBM3"; "cpu" without one): a compiled
+# program serves only the card kind it was compiled for.
+card_slug() {
+  local name; name=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1)
+  [ -n "$name" ] || name=cpu
+  echo "$name" | tr -c 'A-Za-z0-9\n' '_'
+}
+# The demo generation's compiled programs carried from an earlier machine of this card's
+# kind (`benchmarks/carried_programs.py keep` puts them in .jaxcache/<card>/; name .jaxcache
+# in the call's carry): copied into the cache before anything compiles, so the dataset's
+# four MJX rollouts (109-181 s to compile on a fresh H100) load instead.
+carry_in() {
+  local from=${CARRIED:-.jaxcache}/$(card_slug) n
+  n=$(ls "$from"/*-cache 2>/dev/null | wc -l)
+  [ "$n" -gt 0 ] || return 0
+  mkdir -p "$cache" && cp -n "$from"/*-cache "$cache"/ && echo "carried $n compiled generation programs from $from into the cache"
+}
 
 if [ "${1:-}" = watch ]; then
   echo "watch: budget $BUDGET, log $LOG"
@@ -63,6 +87,17 @@ if [ "${1:-}" = watch ]; then
   if [ -n "${OUT:-}" ]; then
     tar czf "$OUT/session.tgz" "$LOG" $(ls -d "$RUNS"/logs 2>/dev/null) \
       $(ls -d "$RUNS"/"$BUDGET"-*/metrics.jsonl "$RUNS"/"$BUDGET"-*/eval 2>/dev/null)
+    # The cache entries the demo generation wrote, each named in its data log beside its
+    # suite: packed (they do not compress) for `benchmarks/carried_programs.py keep`.
+    manifest=$LOG/generation_programs.txt
+    tr '\r' '\n' 2>/dev/null < "$RUNS/logs/data-$BUDGET.log" |
+      sed -n "s/^\([A-Za-z0-9_]*\)'s generation rollout compiled at [0-9]* s (cache entry \(.*\))$/\1 \2/p" > "$manifest"
+    if [ -s "$manifest" ]; then
+      card_slug > "$LOG/card_slug"
+      entries=$(cut -d' ' -f2- "$manifest" | tr ' ' '\n' | while read -r e; do [ -f "$cache/$e" ] && echo "$e"; done)
+      [ -n "$entries" ] && tar cf "$OUT/generation_programs.tar" -C "$LOG" generation_programs.txt card_slug \
+        -C "$cache" $entries
+    fi
   fi
   cat "$LOG/card.txt" "$LOG/session.log" 2>/dev/null
   for f in "$LOG"/*.log "$RUNS"/logs/"$BUDGET"-*.log; do
@@ -88,6 +123,11 @@ if [ "${1:-}" = cut ]; then
   exec python3 benchmarks/paper_table.py cut --budget "$BUDGET" --runs-dir "$RUNS" --cells "$2" --seeds "$3"
 fi
 
+if [ "${1:-}" = carry-in ]; then
+  carry_in
+  exit 0
+fi
+
 if [ "${1:-}" = deadline ]; then
   [ -n "${2:-}" ] || { echo "usage: gpu_session.sh deadline SECONDS_FROM_NOW (0: none)" >&2; exit 2; }
   exec python3 benchmarks/paper_table.py deadline --budget "$BUDGET" --runs-dir "$RUNS" --in-s "$2"
@@ -99,6 +139,7 @@ note() { echo "[$(date +%T)] $*" >> "$LOG/session.log"; }
 nvidia-smi -L > "$LOG/card.txt" 2>&1
 echo "$BUDGET" > "$LOG/budget"
 note "start: budget $BUDGET, cells $CELLS, seeds $SEEDS, $JOBS at a time, deadline ${DEADLINE} s (0: none)"
+carried=$(carry_in) && [ -n "$carried" ] && note "$carried"
 if [ "$GPU_TESTS" != 0 ]; then
   only=(); [ "$GPU_TESTS" != 1 ] && only=(-k "$GPU_TESTS")
   (python3 -m pytest -q -m gpu ${only[@]+"${only[@]}"} tests/test_expert.py tests/test_evaluate.py > "$LOG/gpu-tests.log" 2>&1 \

@@ -12,6 +12,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import os
+import threading
 import warnings
 
 import jax
@@ -29,6 +30,37 @@ def enable_compilation_cache(path: str | None = None) -> str:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
+
+
+def cache_entries() -> frozenset:
+    """The file names of the compiled programs (``*-cache``) in the persistent cache now;
+    empty where the cache is off or its folder is not there yet."""
+    path = jax.config.jax_compilation_cache_dir
+    try:
+        return frozenset(name for name in os.listdir(path) if name.endswith("-cache")) if path else frozenset()
+    except OSError:
+        return frozenset()
+
+
+class CacheWrites:
+    """Which compiled programs reach the persistent cache, claimed as they come (thread-safe).
+
+    Made before some compiles start; each `claim` returns the entries written since the
+    previous one (or since it was made). Called as each compile finishes, it names the file
+    that compile wrote: ``benchmarks/gpu_session.sh`` packs the demo generation's programs
+    that way, for the next machine of the card's kind to load instead of compiling them
+    (docs/results.md, "Running the GPU grid"). A compile answered by the cache writes nothing.
+    """
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._seen = cache_entries()
+
+    def claim(self) -> list:
+        with self._lock:
+            now = cache_entries()
+            new, self._seen = sorted(now - self._seen), self._seen | now
+            return new
 
 
 _CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"

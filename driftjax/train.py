@@ -28,7 +28,7 @@ import optax
 
 from driftjax import checkpoint as ckpt_lib
 from driftjax import configlib, inputs, models, objectives, sharding
-from driftjax.compile_cache import enable_compilation_cache, persistent_cache_hits
+from driftjax.compile_cache import CacheWrites, enable_compilation_cache, persistent_cache_hits
 from driftjax.data import DataLoader, LeRobotDataset, NormStats, save_norm_stats
 from driftjax.data.lerobot import source_of
 
@@ -426,10 +426,16 @@ def _generate_demos(config, root: pathlib.Path, suites: tuple, image_size: int, 
         print(f"compiling the generation rollouts of {len(suites)} suites side by side; each suite is generated "
               f"once its own is compiled ...", flush=True)
         t0 = time.perf_counter()
+        writes = CacheWrites()
         compiling = generate.start_compiling_generation(suites, image_size)
-        for name, future in compiling.items():  # when each is ready, against its generation's start
-            future.add_done_callback(lambda _, name=name: print(
-                f"\n{name}'s generation rollout compiled at {time.perf_counter() - t0:.0f} s", flush=True))
+
+        def report_compiled(name):  # when each is ready, against its generation's start
+            written = writes.claim()  # the file its compile wrote: what gpu_session.sh carries
+            where = f"cache entry {' '.join(written)}" if written else "nothing new in the persistent cache"
+            print(f"\n{name}'s generation rollout compiled at {time.perf_counter() - t0:.0f} s ({where})", flush=True)
+
+        for name, future in compiling.items():
+            future.add_done_callback(lambda _, name=name: report_compiled(name))
 
         def report_when_all_compiled():
             concurrent.futures.wait(list(compiling.values()))

@@ -92,3 +92,40 @@ def test_a_program_key_changes_with_what_shapes_the_program():
     key = program_key(suite="spatial", chunk=64)
     assert key == program_key(chunk=64, suite="spatial") and len(key) == 32 and key.isalnum()
     assert key != program_key(suite="spatial", chunk=32) and key != program_key(suite="goal", chunk=64)
+
+
+def test_cache_writes_names_the_file_each_compile_writes_and_nothing_for_a_hit(tmp_path):
+    """`CacheWrites.claim` returns the persistent-cache entry a compile has just written
+    (what gpu_session.sh packs for the next machine), and nothing when the cache answered the
+    compile. In a process of its own: the cache's folder is fixed once a process uses it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = """
+import json, jax, jax.numpy as jnp, numpy as np
+from driftjax import compile_cache
+compile_cache.enable_compilation_cache()
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+writes = compile_cache.CacheWrites()
+before = writes.claim()
+def program(x):
+    return jnp.cumsum(jnp.sin(x) * 3.0)
+x = np.ones(7, np.float32)  # not jnp: that would compile (and cache) a program of its own
+jax.jit(program).lower(x).compile()
+first = writes.claim()
+jax.clear_caches()
+jax.jit(program).lower(x).compile()  # the same program: loaded from the cache
+again = writes.claim()
+print(json.dumps({"before": before, "first": first, "again": again,
+                  "entries": sorted(compile_cache.cache_entries())}))
+"""
+    env = {**os.environ, "DRIFTJAX_JAX_CACHE": str(tmp_path / "cache"), "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["before"] == [] and report["again"] == []
+    assert len(report["first"]) == 1 and report["first"][0].endswith("-cache")
+    assert report["first"] == report["entries"] == sorted(
+        name for name in os.listdir(tmp_path / "cache") if name.endswith("-cache"))

@@ -3,6 +3,7 @@
 import dataclasses
 import os
 import pathlib
+import re
 import shutil
 import signal
 import subprocess
@@ -169,9 +170,11 @@ def test_each_suites_demos_are_generated_once_its_own_rollout_is_compiled(tmp_pa
     """MJX demo generation: a suite is generated as soon as its rollout is compiled, while
     the later suites' still compile; the suites go in their given order, each with its own
     executable (a failed compile falls back to jit), and the all-compiled line that
-    benchmarks/paper_table.py waits for comes only once every compile is done."""
+    benchmarks/paper_table.py waits for comes only once every compile is done. Each suite's
+    line names the persistent-cache entry its compile wrote (what gpu_session.sh carries)."""
     import concurrent.futures
 
+    from driftjax import compile_cache
     from driftjax.envs import generate
 
     suites = ("spatial", "object", "goal")
@@ -185,10 +188,19 @@ def test_each_suites_demos_are_generated_once_its_own_rollout_is_compiled(tmp_pa
         if not all(f.done() for f in compiles.values()):  # some compile still runs
             assert train.GENERATION_COMPILED not in printed[-1]
         later = {"spatial": "object", "object": "goal"}.get(name)
-        if later:  # the next compile ends while this suite is generated; goal's fails
+        if later:  # the next compile ends while this suite is generated; goal's fails, writing nothing
+            if later != "goal":
+                in_cache.add(f"jit__lambda-{later}-cache")
             compiles[later].set_result(None if later == "goal" else f"{later}'s rollout")
 
-    monkeypatch.setattr(generate, "start_compiling_generation", lambda names, image_size: dict(compiles))
+    in_cache = {"jit_older-cache"}  # there before the generation: nobody's
+
+    def start_compiling(names, image_size):
+        in_cache.add("jit__lambda-spatial-cache")  # spatial's compile, already done
+        return dict(compiles)
+
+    monkeypatch.setattr(compile_cache, "cache_entries", lambda: frozenset(in_cache))
+    monkeypatch.setattr(generate, "start_compiling_generation", start_compiling)
     monkeypatch.setattr(generate, "generate_suite", fake_generate)
     monkeypatch.setattr("driftjax.data.LeRobotWriter", lambda *a, **k: _NullWriter())
     train._generate_demos(_demo_config(tmp_path / "demos"), tmp_path / "demos", suites, 32, "mjx")
@@ -201,6 +213,10 @@ def test_each_suites_demos_are_generated_once_its_own_rollout_is_compiled(tmp_pa
         out += capsys.readouterr().out
     assert f"{train.GENERATION_COMPILED} of 3 suites side by side in" in out
     assert all(f"{name}'s generation rollout compiled at" in out for name in suites)
+    for name in ("spatial", "object"):
+        assert re.search(fr"{name}'s generation rollout compiled at \d+ s \(cache entry jit__lambda-{name}-cache\)",
+                         out), out
+    assert re.search(r"goal's generation rollout compiled at \d+ s \(nothing new in the persistent cache\)", out)
 
 
 class _NullWriter:

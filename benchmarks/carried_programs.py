@@ -1,0 +1,153 @@
+"""Keeps the demo generation's compiled programs for the next GPU machine of the same kind.
+
+Each fresh GPU machine compiles the dataset's four MJX generation rollouts before it can
+generate a demo: 109-181 s of an H100 session's 1,800 (docs/results.md, "Running the GPU
+grid"). JAX's persistent cache can load them instead, but a fresh machine starts with an
+empty cache, and a call carries at most 64 MiB of working tree, packages included. So:
+
+* on the GPU machine, `gpu_session.sh watch` packs the cache entries the generation wrote
+  (each named in the data log beside its suite) into ``$OUT/generation_programs.tar``;
+* here, ``keep TAR`` puts them in ``.jaxcache/<card>/`` (git-ignored), as many as the
+  carry's limit leaves room for beside the tree and ``.whl``, in the suites' order of
+  generation (the first suite's program saves the most: the later suites' compiles run
+  beside the earlier suites' generation);
+* the next call names ``.jaxcache`` in its carry, and `gpu_session.sh` copies the card's
+  programs into the cache before the dataset compiles. JAX checks each entry's key (the
+  program, jax's version, the card kind) and compiles afresh on a miss.
+
+``fit`` drops programs again when the tree has grown past the room; run it before a call.
+
+usage: python benchmarks/carried_programs.py keep runs/cpu42/N/generation_programs.tar
+       python benchmarks/carried_programs.py fit
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import subprocess
+import sys
+import tarfile
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+LIMIT_BYTES = 64 * 2**20  # what one device call carries: tree, untracked files and carried paths
+MARGIN_BYTES = 2**20  # the tree grows between `fit` and the call (a session's logs, notes)
+CARRIED = (".whl",)  # the other carried paths (benchmarks/device_site.sh's packages)
+MANIFEST = "manifest.txt"  # "<suite> <entry> [<entry> ...]" per line, in generation order
+
+
+def _size(path: pathlib.Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else 0
+
+
+def tree_bytes(root: pathlib.Path) -> int:
+    """Bytes of the files a call sends besides its carry: tracked, and untracked but not ignored."""
+    names = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=root,
+                           capture_output=True, check=True).stdout.split(b"\0")
+    return sum(_size(root / name.decode()) for name in names if name and (root / name.decode()).is_file())
+
+
+def read_manifest(folder: pathlib.Path) -> list[tuple[str, list[str]]]:
+    """``[(suite, [entry, ...]), ...]`` in the suites' order of generation."""
+    path = folder / MANIFEST
+    rows = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        suite, *entries = line.split()
+        rows.append((suite, entries))
+    from driftjax.envs.tasks import SUITE_NAMES  # noqa: PLC0415 (the order the dataset generates them in)
+
+    rank = {name: i for i, name in enumerate(SUITE_NAMES)}
+    return sorted(rows, key=lambda row: rank.get(row[0], len(rank)))
+
+
+def programs_that_fit(sizes: list[int], room: int) -> int:
+    """How many of the programs (in order, each all or nothing) fit in ``room`` bytes."""
+    kept, used = 0, 0
+    for size in sizes:
+        if used + size > room:
+            break
+        kept, used = kept + 1, used + size
+    return kept
+
+
+def fit(root: pathlib.Path, limit: int = LIMIT_BYTES, margin: int = MARGIN_BYTES) -> dict:
+    """Drops each card's last programs (its last suites') until the call fits ``limit``
+    less ``margin``; writes the manifests back and returns what it kept and dropped."""
+    carried = root / ".jaxcache"
+    base = tree_bytes(root) + sum(_size(root / name) for name in CARRIED)
+    room = limit - margin - base
+    report = {"tree_and_packages_bytes": base, "limit_bytes": limit, "margin_bytes": margin, "cards": {}}
+    for card in sorted(p for p in carried.iterdir() if p.is_dir()) if carried.is_dir() else []:
+        rows = [(suite, [e for e in entries if (card / e).is_file()]) for suite, entries in read_manifest(card)]
+        rows = [row for row in rows if row[1]]
+        sizes = [sum(_size(card / e) for e in entries) for _, entries in rows]
+        kept = programs_that_fit(sizes, max(room, 0))
+        room -= sum(sizes[:kept])
+        keeps = {MANIFEST} | {e for _, entries in rows[:kept] for e in entries}
+        for path in card.iterdir():  # a dropped suite's entries, and any the manifest does not name
+            if path.name not in keeps:
+                path.unlink()
+        (card / MANIFEST).write_text("".join(f"{suite} {' '.join(entries)}\n" for suite, entries in rows[:kept]))
+        report["cards"][card.name] = {"kept": [s for s, _ in rows[:kept]], "dropped": [s for s, _ in rows[kept:]],
+                                      "bytes": sum(sizes[:kept])}
+    report["room_left_bytes"] = room
+    return report
+
+
+def keep(tar_path: pathlib.Path, root: pathlib.Path, limit: int = LIMIT_BYTES, margin: int = MARGIN_BYTES) -> dict:
+    """Unpacks a watch's ``generation_programs.tar`` into ``.jaxcache/<card>/`` (replacing
+    that card's earlier programs: they were compiled from older code, or are the same), then
+    `fit`."""
+    with tarfile.open(tar_path) as tar:
+        names = set(tar.getnames())
+        for needed in ("generation_programs.txt", "card_slug"):
+            if needed not in names:
+                sys.exit(f"{tar_path}: no {needed}; is it a gpu_session.sh watch's generation_programs.tar?")
+        card = tar.extractfile("card_slug").read().decode().strip()
+        if not card or "/" in card or card.startswith("."):
+            sys.exit(f"{tar_path}: bad card name {card!r}")
+        manifest = tar.extractfile("generation_programs.txt").read().decode()
+        folder = root / ".jaxcache" / card
+        folder.mkdir(parents=True, exist_ok=True)
+        for old in folder.iterdir():
+            old.unlink()
+        entries = {e for line in manifest.splitlines() for e in line.split()[1:]}
+        for member in tar.getmembers():
+            if member.name in entries and member.isfile():
+                (folder / member.name).write_bytes(tar.extractfile(member).read())
+        (folder / MANIFEST).write_text(manifest)
+    return fit(root, limit, margin)
+
+
+def _print(report: dict) -> None:
+    mb = 1e6
+    print(f"tree and packages: {report['tree_and_packages_bytes'] / mb:.2f} MB of {report['limit_bytes'] / mb:.2f} "
+          f"(margin {report['margin_bytes'] / mb:.2f})")
+    for card, row in report["cards"].items():
+        print(f".jaxcache/{card}: {row['bytes'] / mb:.2f} MB, kept {', '.join(row['kept']) or 'none'}"
+              + (f"; dropped {', '.join(row['dropped'])}" if row["dropped"] else ""))
+    print(f"room left: {report['room_left_bytes'] / mb:.2f} MB")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    k = sub.add_parser("keep", help="unpack a watch's generation_programs.tar into .jaxcache/<card>/, then fit")
+    k.add_argument("tar", type=pathlib.Path)
+    sub.add_parser("fit", help="drop carried programs until the call fits its 64 MiB")
+    for p in sub.choices.values():
+        p.add_argument("--root", type=pathlib.Path, default=ROOT)
+        p.add_argument("--limit-bytes", type=int, default=LIMIT_BYTES)
+        p.add_argument("--margin-bytes", type=int, default=MARGIN_BYTES)
+    args = parser.parse_args(argv)
+    if args.command == "keep":
+        report = keep(args.tar, args.root, args.limit_bytes, args.margin_bytes)
+    else:
+        report = fit(args.root, args.limit_bytes, args.margin_bytes)
+    _print(report)
+
+
+if __name__ == "__main__":
+    main()

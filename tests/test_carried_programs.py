@@ -1,0 +1,124 @@
+"""benchmarks/carried_programs.py and gpu_session.sh's side of it: the demo generation's
+compiled programs packed on the GPU machine, kept here within the carry's limit, and copied
+into the next machine's compilation cache."""
+
+import io
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+import tarfile
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import carried_programs  # noqa: E402
+
+CARD = "NVIDIA_H100_80GB_HBM3"
+
+
+def _repo(tmp_path: pathlib.Path) -> pathlib.Path:
+    root = tmp_path / "repo"
+    root.mkdir()
+    subprocess.run(["git", "init", "-q"], cwd=root, check=True)
+    (root / ".gitignore").write_text("/.whl/\n/.jaxcache/\n")
+    (root / "code.py").write_bytes(b"x" * 1000)
+    subprocess.run(["git", "add", "."], cwd=root, check=True)
+    (root / ".whl").mkdir()
+    (root / ".whl" / "site.tar.xz").write_bytes(b"w" * 2000)
+    return root
+
+
+def _tar(path: pathlib.Path, files: dict) -> pathlib.Path:
+    with tarfile.open(path, "w") as tar:
+        for name, data in files.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    return path
+
+
+def test_keep_carries_the_first_suites_programs_that_fit_and_fit_drops_more_as_the_tree_grows(tmp_path):
+    root = _repo(tmp_path)
+    base = carried_programs.tree_bytes(root) + 2000
+    assert base == 1000 + len("/.whl/\n/.jaxcache/\n") + 2000  # the tree, untracked .gitignore included, and .whl
+    sizes = {"e_spatial": 300, "e_spatial_init": 50, "e_object": 300, "e_goal": 300, "e_long": 300}
+    tar = _tar(tmp_path / "generation_programs.tar", {
+        # in the order the compiles ended, not the suites' order
+        "generation_programs.txt": b"long e_long\nspatial e_spatial e_spatial_init\nobject e_object\ngoal e_goal\n",
+        "card_slug": f"{CARD}\n".encode(), "stray": b"s" * 10,
+        **{name: b"p" * size for name, size in sizes.items()}})
+    margin = 100
+    report = carried_programs.keep(tar, root, limit=base + margin + 350 + 300 + 299, margin=margin)
+    folder = root / ".jaxcache" / CARD
+    assert report["cards"][CARD] == {"kept": ["spatial", "object"], "dropped": ["goal", "long"], "bytes": 650}
+    assert sorted(p.name for p in folder.iterdir()) == ["e_object", "e_spatial", "e_spatial_init", "manifest.txt"]
+    assert (folder / "manifest.txt").read_text() == "spatial e_spatial e_spatial_init\nobject e_object\n"
+    assert report["room_left_bytes"] == 299
+    (root / "notes.md").write_bytes(b"n" * 400)  # the tree grew: object's program no longer fits
+    report = carried_programs.fit(root, limit=base + margin + 350 + 300 + 299, margin=margin)
+    assert report["cards"][CARD]["kept"] == ["spatial"] and sorted(p.name for p in folder.iterdir()) == [
+        "e_spatial", "e_spatial_init", "manifest.txt"]
+    report = carried_programs.fit(root, limit=base, margin=margin)  # no room at all
+    assert report["cards"][CARD]["kept"] == [] and [p.name for p in folder.iterdir()] == ["manifest.txt"]
+
+
+def test_keep_refuses_a_tar_that_is_not_a_watchs(tmp_path):
+    root = _repo(tmp_path)
+    with pytest.raises(SystemExit, match="no card_slug"):
+        carried_programs.keep(_tar(tmp_path / "t.tar", {"generation_programs.txt": b"spatial e\n"}), root)
+    with pytest.raises(SystemExit, match="bad card name"):
+        carried_programs.keep(_tar(tmp_path / "u.tar", {"generation_programs.txt": b"spatial e\n",
+                                                         "card_slug": b"../x"}), root)
+
+
+def _card_slug() -> str:
+    name = ""
+    if shutil.which("nvidia-smi"):
+        name = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                              text=True).stdout.splitlines()[:1]
+        name = name[0] if name else ""
+    return "".join(c if c.isalnum() else "_" for c in (name or "cpu"))
+
+
+def test_a_watch_packs_the_generations_cache_entries_and_a_start_carries_them_in(tmp_path):
+    """The watch packs the entries the data log names (and only those there), with its
+    manifest and the card's name; `gpu_session.sh carry-in` copies a card's carried programs
+    into the cache, keeping any entry already there."""
+    logs, cache, out = tmp_path / "runs" / "logs", tmp_path / "cache", tmp_path / "out"
+    for d in (logs, cache, out):
+        d.mkdir(parents=True)
+    (logs / "data-gpu-pilot.log").write_text(
+        "compiling the generation rollouts of 3 suites side by side; each suite is generated once its own is compiled ...\n"
+        "\nobject's generation rollout compiled at 70 s (cache entry jit__lambda-b-cache jit_init-c-cache)\n"
+        "spatial:  50%|#####     | 100/200 [00:10<00:10,  9.0it/s]\r"
+        "\nspatial's generation rollout compiled at 80 s (cache entry jit__lambda-a-cache)\n"
+        "\ngoal's generation rollout compiled at 90 s (nothing new in the persistent cache)\n"
+        "\nlong's generation rollout compiled at 95 s (cache entry jit__lambda-gone-cache)\n")
+    for name in ("jit__lambda-a-cache", "jit__lambda-b-cache", "jit_init-c-cache", "jit_train-d-cache"):
+        (cache / name).write_bytes(name.encode())
+    env = {**{k: v for k, v in os.environ.items() if k not in ("BUDGET",)}, "LOG": str(tmp_path / "log"),
+           "RUNS": str(tmp_path / "runs"), "OUT": str(out), "DRIFTJAX_JAX_CACHE": str(cache),
+           "CARRIED": str(tmp_path / "carried")}
+    script = str(ROOT / "benchmarks" / "gpu_session.sh")
+    subprocess.run(["bash", script, "watch", "0"], capture_output=True, text=True, check=True, env=env)
+    with tarfile.open(out / "generation_programs.tar") as tar:
+        assert sorted(tar.getnames()) == ["card_slug", "generation_programs.txt", "jit__lambda-a-cache",
+                                          "jit__lambda-b-cache", "jit_init-c-cache"]
+        assert tar.extractfile("generation_programs.txt").read().decode() == (
+            "object jit__lambda-b-cache jit_init-c-cache\nspatial jit__lambda-a-cache\nlong jit__lambda-gone-cache\n")
+        assert tar.extractfile("card_slug").read().decode().strip() == _card_slug()
+
+    carried = tmp_path / "carried" / _card_slug()
+    carried.mkdir(parents=True)
+    (carried / "jit__lambda-e-cache").write_bytes(b"carried")
+    (carried / "jit__lambda-a-cache").write_bytes(b"older copy")
+    (carried / "manifest.txt").write_text("spatial jit__lambda-e-cache\n")
+    result = subprocess.run(["bash", script, "carry-in"], capture_output=True, text=True, check=True, env=env)
+    assert f"carried 2 compiled generation programs from {carried}" in result.stdout
+    assert (cache / "jit__lambda-e-cache").read_bytes() == b"carried"
+    assert (cache / "jit__lambda-a-cache").read_bytes() == b"jit__lambda-a-cache"  # not overwritten
+    assert not (cache / "manifest.txt").exists()
