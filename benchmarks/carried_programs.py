@@ -31,7 +31,7 @@ import tarfile
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 LIMIT_BYTES = 64 * 2**20  # what one device call carries: tree, untracked files and carried paths
-MARGIN_BYTES = 2**20  # the tree grows between `fit` and the call (a session's logs, notes)
+MARGIN_BYTES = 2**19  # the tree may grow a little between `fit` and a call: run `fit` just before
 CARRIED = (".whl",)  # the other carried paths (benchmarks/device_site.sh's packages)
 MANIFEST = "manifest.txt"  # "<suite> <entry> [<entry> ...]" per line, in generation order
 
