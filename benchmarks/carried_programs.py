@@ -36,10 +36,17 @@ CARRIED = (".whl",)  # the other carried paths (benchmarks/device_site.sh's pack
 MANIFEST = "manifest.txt"  # "<suite> <entry> [<entry> ...]" per line, in generation order
 
 
+def file_cost(size: int) -> int:
+    """What a file of ``size`` bytes counts towards a call's limit, as a tar of the tree
+    measures it: a 512-byte header and the contents padded to 512 bytes. (Its sum over the
+    tree matched the device tool's refusal: 64.15 MiB refused, the files' bytes alone 63.3.)"""
+    return 512 + -(-size // 512) * 512
+
+
 def _size(path: pathlib.Path) -> int:
     if path.is_file():
-        return path.stat().st_size
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else 0
+        return file_cost(path.stat().st_size)
+    return sum(file_cost(p.stat().st_size) for p in path.rglob("*") if p.is_file()) if path.is_dir() else 0
 
 
 def tree_bytes(root: pathlib.Path) -> int:

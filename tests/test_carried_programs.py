@@ -43,23 +43,25 @@ def _tar(path: pathlib.Path, files: dict) -> pathlib.Path:
 
 def test_keep_carries_the_first_suites_programs_that_fit_and_fit_drops_more_as_the_tree_grows(tmp_path):
     root = _repo(tmp_path)
-    base = carried_programs.tree_bytes(root) + 2000
-    assert base == 1000 + len("/.whl/\n/.jaxcache/\n") + 2000  # the tree, untracked .gitignore included, and .whl
-    sizes = {"e_spatial": 300, "e_spatial_init": 50, "e_object": 300, "e_goal": 300, "e_long": 300}
+    cost = carried_programs.file_cost
+    assert (cost(0), cost(1), cost(512), cost(513)) == (512, 1024, 1024, 1536)  # a tar's header and padding
+    base = carried_programs.tree_bytes(root) + cost(2000)
+    assert base == cost(1000) + cost(len("/.whl/\n/.jaxcache/\n")) + cost(2000)  # the tree, untracked .gitignore, .whl
+    sizes = {"e_spatial": 300, "e_spatial_init": 50, "e_object": 300, "e_goal": 300, "e_long": 300}  # 1024 B each
     tar = _tar(tmp_path / "generation_programs.tar", {
         # in the order the compiles ended, not the suites' order
         "generation_programs.txt": b"long e_long\nspatial e_spatial e_spatial_init\nobject e_object\ngoal e_goal\n",
         "card_slug": f"{CARD}\n".encode(), "stray": b"s" * 10,
         **{name: b"p" * size for name, size in sizes.items()}})
     margin = 100
-    report = carried_programs.keep(tar, root, limit=base + margin + 350 + 300 + 299, margin=margin)
+    report = carried_programs.keep(tar, root, limit=base + margin + 2048 + 1024 + 1023, margin=margin)
     folder = root / ".jaxcache" / CARD
-    assert report["cards"][CARD] == {"kept": ["spatial", "object"], "dropped": ["goal", "long"], "bytes": 650}
+    assert report["cards"][CARD] == {"kept": ["spatial", "object"], "dropped": ["goal", "long"], "bytes": 3072}
     assert sorted(p.name for p in folder.iterdir()) == ["e_object", "e_spatial", "e_spatial_init", "manifest.txt"]
     assert (folder / "manifest.txt").read_text() == "spatial e_spatial e_spatial_init\nobject e_object\n"
-    assert report["room_left_bytes"] == 299
-    (root / "notes.md").write_bytes(b"n" * 400)  # the tree grew: object's program no longer fits
-    report = carried_programs.fit(root, limit=base + margin + 350 + 300 + 299, margin=margin)
+    assert report["room_left_bytes"] == 1023
+    (root / "notes.md").write_bytes(b"n" * 400)  # the tree grew (1024 B): object's program no longer fits
+    report = carried_programs.fit(root, limit=base + margin + 2048 + 1024 + 1023, margin=margin)
     assert report["cards"][CARD]["kept"] == ["spatial"] and sorted(p.name for p in folder.iterdir()) == [
         "e_spatial", "e_spatial_init", "manifest.txt"]
     report = carried_programs.fit(root, limit=base, margin=margin)  # no room at all
