@@ -104,9 +104,11 @@ def fit(root: pathlib.Path, limit: int = LIMIT_BYTES, margin: int = MARGIN_BYTES
 
 
 def keep(tar_path: pathlib.Path, root: pathlib.Path, limit: int = LIMIT_BYTES, margin: int = MARGIN_BYTES) -> dict:
-    """Unpacks a watch's ``generation_programs.tar`` into ``.jaxcache/<card>/`` (replacing
-    that card's earlier programs: they were compiled from older code, or are the same), then
-    `fit`."""
+    """Unpacks a watch's ``generation_programs.tar`` into ``.jaxcache/<card>/``, then `fit`.
+
+    A suite the tar names replaces that suite's earlier programs (compiled from older code,
+    or the same). A suite it does not name keeps what was carried: its compile was answered
+    from the cache, so those programs still serve."""
     with tarfile.open(tar_path) as tar:
         names = set(tar.getnames())
         for needed in ("generation_programs.txt", "card_slug"):
@@ -115,16 +117,21 @@ def keep(tar_path: pathlib.Path, root: pathlib.Path, limit: int = LIMIT_BYTES, m
         card = tar.extractfile("card_slug").read().decode().strip()
         if not card or "/" in card or card.startswith("."):
             sys.exit(f"{tar_path}: bad card name {card!r}")
-        manifest = tar.extractfile("generation_programs.txt").read().decode()
+        new = {line.split()[0]: line.split()[1:] for line in
+               tar.extractfile("generation_programs.txt").read().decode().splitlines() if line.split()}
         folder = root / ".jaxcache" / card
         folder.mkdir(parents=True, exist_ok=True)
-        for old in folder.iterdir():
-            old.unlink()
-        entries = {e for line in manifest.splitlines() for e in line.split()[1:]}
+        rows = {suite: entries for suite, entries in read_manifest(folder) if suite not in new}
+        rows.update(new)
+        keeps = {MANIFEST} | {e for entries in rows.values() for e in entries}
+        for path in folder.iterdir():
+            if path.name not in keeps:
+                path.unlink()
+        entries = {e for suite in new for e in new[suite]}
         for member in tar.getmembers():
             if member.name in entries and member.isfile():
                 (folder / member.name).write_bytes(tar.extractfile(member).read())
-        (folder / MANIFEST).write_text(manifest)
+        (folder / MANIFEST).write_text("".join(f"{suite} {' '.join(e)}\n" for suite, e in rows.items()))
     return fit(root, limit, margin)
 
 

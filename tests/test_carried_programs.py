@@ -68,6 +68,23 @@ def test_keep_carries_the_first_suites_programs_that_fit_and_fit_drops_more_as_t
     assert report["cards"][CARD]["kept"] == [] and [p.name for p in folder.iterdir()] == ["manifest.txt"]
 
 
+def test_a_later_keep_replaces_the_suites_it_names_and_keeps_those_answered_from_the_cache(tmp_path):
+    """The next session's watch names only the suites its cache did not answer: those
+    replace their earlier programs, and the carried ones that served stay."""
+    root = _repo(tmp_path)
+    card = {"card_slug": CARD.encode()}
+    carried_programs.keep(_tar(tmp_path / "a.tar", {
+        "generation_programs.txt": b"spatial e_spatial\nobject e_object\n", **card,
+        "e_spatial": b"1", "e_object": b"2"}), root)
+    report = carried_programs.keep(_tar(tmp_path / "b.tar", {  # spatial loaded; object compiled anew
+        "generation_programs.txt": b"object e_object_new\ngoal e_goal\n", **card,
+        "e_object_new": b"3", "e_goal": b"4"}), root)
+    folder = root / ".jaxcache" / CARD
+    assert report["cards"][CARD]["kept"] == ["spatial", "object", "goal"]
+    assert sorted(p.name for p in folder.iterdir()) == ["e_goal", "e_object_new", "e_spatial", "manifest.txt"]
+    assert (folder / "manifest.txt").read_text() == "spatial e_spatial\nobject e_object_new\ngoal e_goal\n"
+
+
 def test_keep_refuses_a_tar_that_is_not_a_watchs(tmp_path):
     root = _repo(tmp_path)
     with pytest.raises(SystemExit, match="no card_slug"):
