@@ -5,11 +5,13 @@
 # the wheels that `../shared/tools/device-wheels` gathers come to about 142 MiB, so they no
 # longer travel as wheels. This installs them here for Python 3.12, drops what no driftjax
 # code path on the GPU machine imports (pyarrow's Flight, S3 and C++ headers and tests,
-# MuJoCo's Studio web viewer, Filament renderer, interactive viewer, C headers and test
-# models, the packages' own tests, the Google Cloud clients that only `gs://` paths would use,
-# PyOpenGL for on-screen rendering), strips the libraries' symbol tables and packs the rest
-# with xz: about 46 MiB, which leaves room in a call's carry for the compiled programs of
-# benchmarks/carried_programs.py. Then, at the start of each device command:
+# MuJoCo's Studio web viewer, Filament renderer, interactive viewer, C headers, test models
+# and MuJoCo Warp (MJX imports it only where NVIDIA Warp is installed), Pillow's AVIF codec
+# (its plugin is optional), the packages' own tests, the Google Cloud clients that only
+# `gs://` paths would use, PyOpenGL for on-screen rendering), strips the libraries' symbol
+# tables and packs the rest with xz: about 44 MiB, which leaves room in a call's carry for
+# the compiled programs of benchmarks/carried_programs.py. Then, at the start of each
+# device command:
 #
 #   mkdir -p /tmp/site && tar xJf .whl/site.tar.xz -C /tmp/site \
 #     && export PYTHONPATH=$PWD:/tmp/site || exit
@@ -34,7 +36,7 @@ py312 -m pip install -q --disable-pip-version-check --no-index --no-deps --no-co
     pyarrow/libarrow_s3.so* pyarrow/_s3fs* pyarrow/_pyarrow_cpp_tests* \
     mujoco/experimental mujoco/mjx/test_data OpenGL PyOpenGL* \
     mujoco/_render_filament* mujoco/mjrf.py mujoco/rendering/filament mujoco/_simulate* \
-    mujoco/include mujoco/testdata \
+    mujoco/include mujoco/testdata mujoco/mjx/third_party/mujoco_warp PIL/_avif* pillow.libs/libavif* \
     cryptography* aiohttp* grpc* grpcio* gcsfs* google_* googleapis*
   # Tests that ship inside the packages (pytest's own code is in _pytest, not here).
   find . -name '*_test.py' -delete
@@ -70,6 +72,9 @@ venv=${DEVICE_SITE_VENV:-$HOME/.cache/driftjax/device-site-venv}
 PYTHONPATH=$PWD:$site JAX_PLATFORMS=cpu "$venv/bin/python" -c "
 import driftjax.train, driftjax.evaluate, driftjax.envs.generate, driftjax.checkpoint
 import mujoco, mujoco.mjx, flax, optax, orbax.checkpoint, pyarrow.parquet, tensorboardX, PIL.Image, pytest
+import io, PIL.ImageFont, numpy as np  # a PNG round trip and the label font (the videos' captions)
+buf = io.BytesIO(); PIL.Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(buf, format='PNG')
+assert PIL.Image.open(io.BytesIO(buf.getvalue())).size == (4, 4); PIL.ImageFont.load_default()
 print('device_site: the GPU machine\'s imports work')"
 rm -rf .whl && mkdir .whl
 tar cf - -C "$site" . | xz -T2 -9 > .whl/site.tar.xz
