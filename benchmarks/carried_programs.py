@@ -1,7 +1,7 @@
 """Keeps the demo generation's compiled programs for the next GPU machine of the same kind.
 
 Each fresh GPU machine compiles the dataset's four MJX generation rollouts before it can
-generate a demo: 109-181 s of an H100 session's 1,800 (docs/results.md, "Running the GPU
+generate a demo: 92-181 s of an H100 session's 1,800 (docs/results.md, "Running the GPU
 grid"). JAX's persistent cache can load them instead, but a fresh machine starts with an
 empty cache, and a call carries at most 64 MiB of working tree, packages included. So:
 
@@ -38,8 +38,10 @@ MANIFEST = "manifest.txt"  # "<suite> <entry> [<entry> ...]" per line, in genera
 
 def file_cost(size: int) -> int:
     """What a file of ``size`` bytes counts towards a call's limit, as a tar of the tree
-    measures it: a 512-byte header and the contents padded to 512 bytes. (Its sum over the
-    tree matched the device tool's refusal: 64.15 MiB refused, the files' bytes alone 63.3.)"""
+    measures it: a 512-byte header and the contents padded to 512 bytes. The tool counts more
+    than the bytes: it refused a call of 63.3 MiB of file contents, 64.15 MiB counted so
+    (session 42); its own rule is not documented, so this is the stricter guess that
+    explains the refusal."""
     return 512 + -(-size // 512) * 512
 
 
