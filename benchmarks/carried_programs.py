@@ -58,17 +58,24 @@ def tree_bytes(root: pathlib.Path) -> int:
     return sum(_size(root / name.decode()) for name in names if name and (root / name.decode()).is_file())
 
 
+def parse_manifest(text: str) -> dict[str, list[str]]:
+    """``{suite: [entry, ...]}`` from manifest lines ("<suite> <entry> [<entry> ...]")."""
+    return {fields[0]: fields[1:] for fields in (line.split() for line in text.splitlines()) if fields}
+
+
 def read_manifest(folder: pathlib.Path) -> list[tuple[str, list[str]]]:
     """``[(suite, [entry, ...]), ...]`` in the suites' order of generation."""
     path = folder / MANIFEST
-    rows = []
-    for line in path.read_text().splitlines() if path.exists() else []:
-        suite, *entries = line.split()
-        rows.append((suite, entries))
+    rows = parse_manifest(path.read_text()) if path.exists() else {}
     from driftjax.envs.tasks import SUITE_NAMES  # noqa: PLC0415 (the order the dataset generates them in)
 
     rank = {name: i for i, name in enumerate(SUITE_NAMES)}
-    return sorted(rows, key=lambda row: rank.get(row[0], len(rank)))
+    return sorted(rows.items(), key=lambda row: rank.get(row[0], len(rank)))
+
+
+def write_manifest(folder: pathlib.Path, rows) -> None:
+    """``rows``: ``(suite, [entry, ...])`` pairs."""
+    (folder / MANIFEST).write_text("".join(f"{suite} {' '.join(entries)}\n" for suite, entries in rows))
 
 
 def programs_that_fit(sizes: list[int], room: int) -> int:
@@ -98,7 +105,7 @@ def fit(root: pathlib.Path, limit: int = LIMIT_BYTES, margin: int = MARGIN_BYTES
         for path in card.iterdir():  # a dropped suite's entries, and any the manifest does not name
             if path.name not in keeps:
                 path.unlink()
-        (card / MANIFEST).write_text("".join(f"{suite} {' '.join(entries)}\n" for suite, entries in rows[:kept]))
+        write_manifest(card, rows[:kept])
         report["cards"][card.name] = {"kept": [s for s, _ in rows[:kept]], "dropped": [s for s, _ in rows[kept:]],
                                       "bytes": sum(sizes[:kept])}
     report["room_left_bytes"] = room
@@ -106,7 +113,8 @@ def fit(root: pathlib.Path, limit: int = LIMIT_BYTES, margin: int = MARGIN_BYTES
 
 
 def keep(tar_path: pathlib.Path, root: pathlib.Path, limit: int = LIMIT_BYTES, margin: int = MARGIN_BYTES) -> dict:
-    """Unpacks a watch's ``generation_programs.tar`` into ``.jaxcache/<card>/``, then `fit`.
+    """Unpacks a watch's ``generation_programs.tar`` into ``.jaxcache/<card>/``, then `fit`
+    (which also deletes the files the manifest no longer names).
 
     A suite the tar names replaces that suite's earlier programs (compiled from older code,
     or the same). A suite it does not name keeps what was carried: its compile was answered
@@ -119,21 +127,15 @@ def keep(tar_path: pathlib.Path, root: pathlib.Path, limit: int = LIMIT_BYTES, m
         card = tar.extractfile("card_slug").read().decode().strip()
         if not card or "/" in card or card.startswith("."):
             sys.exit(f"{tar_path}: bad card name {card!r}")
-        new = {line.split()[0]: line.split()[1:] for line in
-               tar.extractfile("generation_programs.txt").read().decode().splitlines() if line.split()}
+        new = parse_manifest(tar.extractfile("generation_programs.txt").read().decode())
         folder = root / ".jaxcache" / card
         folder.mkdir(parents=True, exist_ok=True)
-        rows = {suite: entries for suite, entries in read_manifest(folder) if suite not in new}
-        rows.update(new)
-        keeps = {MANIFEST} | {e for entries in rows.values() for e in entries}
-        for path in folder.iterdir():
-            if path.name not in keeps:
-                path.unlink()
-        entries = {e for suite in new for e in new[suite]}
+        rows = {suite: entries for suite, entries in read_manifest(folder) if suite not in new} | new
+        entries = {e for suite_entries in new.values() for e in suite_entries}
         for member in tar.getmembers():
             if member.name in entries and member.isfile():
                 (folder / member.name).write_bytes(tar.extractfile(member).read())
-        (folder / MANIFEST).write_text("".join(f"{suite} {' '.join(e)}\n" for suite, e in rows.items()))
+        write_manifest(folder, rows.items())
     return fit(root, limit, margin)
 
 

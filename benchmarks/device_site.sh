@@ -55,23 +55,16 @@ py312 -m pip install -q --disable-pip-version-check --no-index --no-deps --no-co
     if file "$lib" | grep -q 'ELF.*not stripped'; then strip --strip-unneeded "$lib"; fi
   done
 )
-# Fail here, not on the GPU machine, if the pruning broke an import the project needs.
-py312 - "$site" <<'PY'
-import importlib.util, sys
-sys.path.insert(0, sys.argv[1])
-import pyarrow.parquet  # noqa: F401  (LeRobot datasets; the only check that needs no numpy)
-missing = [m for m in ("flax", "optax", "orbax.checkpoint", "mujoco", "ml_collections",
-                       "tensorboardX", "google.protobuf", "pytest") if importlib.util.find_spec(m) is None]
-sys.exit(f"device_site: missing {missing}" if missing else 0)
-PY
-# And import what the GPU machine runs, in a Python 3.12 environment with the jax and numpy
-# that machine has (CPU jaxlib here): a pruned file that some import needs fails here.
+# Fail here, not on the GPU machine, if the pruning broke an import the project needs: import
+# what the GPU machine runs, in a Python 3.12 environment with the jax and numpy that machine
+# has (CPU jaxlib here).
 venv=${DEVICE_SITE_VENV:-$HOME/.cache/driftjax/device-site-venv}
 [ -x "$venv/bin/python" ] || py312 -m venv "$venv"
 "$venv/bin/python" -m pip install -q --disable-pip-version-check "jax==0.11.2" "numpy==2.5.2"
 PYTHONPATH=$PWD:$site JAX_PLATFORMS=cpu "$venv/bin/python" -c "
 import driftjax.train, driftjax.evaluate, driftjax.envs.generate, driftjax.checkpoint
-import mujoco, mujoco.mjx, flax, optax, orbax.checkpoint, pyarrow.parquet, tensorboardX, PIL.Image, pytest
+import mujoco, mujoco.mjx, flax, optax, orbax.checkpoint, ml_collections, pyarrow.parquet, pytest
+import tensorboardX, google.protobuf, PIL.Image
 import io, PIL.ImageFont, numpy as np  # a PNG round trip and the label font (the videos' captions)
 buf = io.BytesIO(); PIL.Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(buf, format='PNG')
 assert PIL.Image.open(io.BytesIO(buf.getvalue())).size == (4, 4); PIL.ImageFont.load_default()

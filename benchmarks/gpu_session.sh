@@ -66,7 +66,7 @@ card_slug() {
 # The demo generation's compiled programs carried from an earlier machine of this card's
 # kind (`benchmarks/carried_programs.py keep` puts them in .jaxcache/<card>/; name .jaxcache
 # in the call's carry): copied into the cache before anything compiles, so the dataset's
-# four MJX rollouts (109-181 s to compile on a fresh H100) load instead.
+# four MJX rollouts (92-181 s to compile on a fresh H100) load instead.
 carry_in() {
   local from=${CARRIED:-.jaxcache}/$(card_slug) n
   n=$(ls "$from"/*-cache 2>/dev/null | wc -l)
