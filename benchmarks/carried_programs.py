@@ -11,13 +11,16 @@ empty cache, and a call carries at most 64 MiB of working tree, packages include
   carry's limit leaves room for beside the tree and ``.whl``, in the suites' order of
   generation (the first suite's program saves the most: the later suites' compiles run
   beside the earlier suites' generation);
-* the next call names ``.jaxcache`` in its carry, and `gpu_session.sh` copies the card's
-  programs into the cache before the dataset compiles. JAX checks each entry's key (the
-  program, jax's version, the card kind) and compiles afresh on a miss.
+* the next call names one card's folder in its carry (``.jaxcache/<card>``: the card its
+  kind is likeliest to get, since the room holds about one card's first two suites), and
+  `gpu_session.sh` copies that card's programs into the cache before the dataset compiles.
+  JAX checks each entry's key (the program, jax's version, the card kind) and compiles
+  afresh on a miss, so a card of another kind only loses the carry's room.
 
-``fit`` drops programs again when the tree has grown past the room; run it before a call.
+Each card's folder is fitted to the room on its own, as it travels alone. ``fit`` drops
+programs again when the tree has grown past the room; run it before a call.
 
-usage: python benchmarks/carried_programs.py keep runs/cpu42/N/generation_programs.tar
+usage: python benchmarks/carried_programs.py keep runs/cpu43/N/generation_programs.tar
        python benchmarks/carried_programs.py fit
 """
 
@@ -73,9 +76,13 @@ def read_manifest(folder: pathlib.Path) -> list[tuple[str, list[str]]]:
     return sorted(rows.items(), key=lambda row: rank.get(row[0], len(rank)))
 
 
+def manifest_text(rows) -> str:
+    """``rows``: ``(suite, [entry, ...])`` pairs, as manifest lines."""
+    return "".join(f"{suite} {' '.join(entries)}\n" for suite, entries in rows)
+
+
 def write_manifest(folder: pathlib.Path, rows) -> None:
-    """``rows``: ``(suite, [entry, ...])`` pairs."""
-    (folder / MANIFEST).write_text("".join(f"{suite} {' '.join(entries)}\n" for suite, entries in rows))
+    (folder / MANIFEST).write_text(manifest_text(rows))
 
 
 def programs_that_fit(sizes: list[int], room: int) -> int:
@@ -89,26 +96,28 @@ def programs_that_fit(sizes: list[int], room: int) -> int:
 
 
 def fit(root: pathlib.Path, limit: int = LIMIT_BYTES, margin: int = MARGIN_BYTES) -> dict:
-    """Drops each card's last programs (its last suites') until the call fits ``limit``
-    less ``margin``; writes the manifests back and returns what it kept and dropped."""
+    """Drops each card's last programs (its last suites') until a call carrying that card's
+    folder (``.jaxcache/<card>``, beside ``.whl``) fits ``limit`` less ``margin``; writes the
+    manifests back and returns, per card, what it kept, dropped and left of the room."""
     carried = root / ".jaxcache"
     base = tree_bytes(root) + sum(_size(root / name) for name in CARRIED)
     room = limit - margin - base
-    report = {"tree_and_packages_bytes": base, "limit_bytes": limit, "margin_bytes": margin, "cards": {}}
+    report = {"tree_and_packages_bytes": base, "limit_bytes": limit, "margin_bytes": margin, "room_bytes": room,
+              "cards": {}}
     for card in sorted(p for p in carried.iterdir() if p.is_dir()) if carried.is_dir() else []:
         rows = [(suite, [e for e in entries if (card / e).is_file()]) for suite, entries in read_manifest(card)]
         rows = [row for row in rows if row[1]]
         sizes = [sum(_size(card / e) for e in entries) for _, entries in rows]
-        kept = programs_that_fit(sizes, max(room, 0))
-        room -= sum(sizes[:kept])
+        manifest = file_cost(len(manifest_text(rows)))  # it travels too (the kept rows' is no longer)
+        kept = programs_that_fit(sizes, max(room - manifest, 0))
         keeps = {MANIFEST} | {e for _, entries in rows[:kept] for e in entries}
         for path in card.iterdir():  # a dropped suite's entries, and any the manifest does not name
             if path.name not in keeps:
                 path.unlink()
         write_manifest(card, rows[:kept])
+        used = sum(sizes[:kept]) + _size(card / MANIFEST)
         report["cards"][card.name] = {"kept": [s for s, _ in rows[:kept]], "dropped": [s for s, _ in rows[kept:]],
-                                      "bytes": sum(sizes[:kept])}
-    report["room_left_bytes"] = room
+                                      "bytes": sum(sizes[:kept]), "room_left_bytes": room - used}
     return report
 
 
@@ -143,10 +152,11 @@ def _print(report: dict) -> None:
     mb = 1e6
     print(f"tree and packages: {report['tree_and_packages_bytes'] / mb:.2f} MB of {report['limit_bytes'] / mb:.2f} "
           f"(margin {report['margin_bytes'] / mb:.2f})")
+    print(f"room for one card's programs: {report['room_bytes'] / mb:.2f} MB")
     for card, row in report["cards"].items():
         print(f".jaxcache/{card}: {row['bytes'] / mb:.2f} MB, kept {', '.join(row['kept']) or 'none'}"
-              + (f"; dropped {', '.join(row['dropped'])}" if row["dropped"] else ""))
-    print(f"room left: {report['room_left_bytes'] / mb:.2f} MB")
+              + (f"; dropped {', '.join(row['dropped'])}" if row["dropped"] else "")
+              + f"; room left {row['room_left_bytes'] / mb:.2f} MB (carry \".jaxcache/{card}\")")
 
 
 def main(argv=None) -> None:

@@ -12,7 +12,7 @@
 #
 # It starts by copying the compiled demo-generation programs carried for this card's kind
 # (.jaxcache/<card>/, from `benchmarks/carried_programs.py keep`; the call must name
-# .jaxcache in its carry) into the compilation cache; a watch packs the ones the dataset's
+# .jaxcache/<card> in its carry) into the compilation cache; a watch packs the ones the dataset's
 # generation wrote into $OUT/generation_programs.tar, for `carried_programs.py keep`.
 #
 # What it runs, in order, with every program given an equal slice of the card's memory:
@@ -64,8 +64,8 @@ card_slug() {
   echo "$name" | tr -c 'A-Za-z0-9\n' '_'
 }
 # The demo generation's compiled programs carried from an earlier machine of this card's
-# kind (`benchmarks/carried_programs.py keep` puts them in .jaxcache/<card>/; name .jaxcache
-# in the call's carry): copied into the cache before anything compiles, so the dataset's
+# kind (`benchmarks/carried_programs.py keep` puts them in .jaxcache/<card>/; name that
+# folder in the call's carry, for the card the call's kind is likeliest to get): copied into the cache before anything compiles, so the dataset's
 # four MJX rollouts (92-181 s to compile on a fresh H100) load instead.
 carry_in() {
   local from=${CARRIED:-.jaxcache}/$(card_slug) n

@@ -53,15 +53,16 @@ def test_keep_carries_the_first_suites_programs_that_fit_and_fit_drops_more_as_t
         "generation_programs.txt": b"long e_long\nspatial e_spatial e_spatial_init\nobject e_object\ngoal e_goal\n",
         "card_slug": f"{CARD}\n".encode(), "stray": b"s" * 10,
         **{name: b"p" * size for name, size in sizes.items()}})
-    margin = 100
-    report = carried_programs.keep(tar, root, limit=base + margin + 2048 + 1024 + 1023, margin=margin)
+    margin, manifest = 100, 1024  # the manifest travels with the programs (under 512 B here)
+    limit = base + margin + manifest + 2048 + 1024 + 1023
+    report = carried_programs.keep(tar, root, limit=limit, margin=margin)
     folder = root / ".jaxcache" / CARD
-    assert report["cards"][CARD] == {"kept": ["spatial", "object"], "dropped": ["goal", "long"], "bytes": 3072}
+    assert report["cards"][CARD] == {"kept": ["spatial", "object"], "dropped": ["goal", "long"], "bytes": 3072,
+                                     "room_left_bytes": 1023}
     assert sorted(p.name for p in folder.iterdir()) == ["e_object", "e_spatial", "e_spatial_init", "manifest.txt"]
     assert (folder / "manifest.txt").read_text() == "spatial e_spatial e_spatial_init\nobject e_object\n"
-    assert report["room_left_bytes"] == 1023
     (root / "notes.md").write_bytes(b"n" * 400)  # the tree grew (1024 B): object's program no longer fits
-    report = carried_programs.fit(root, limit=base + margin + 2048 + 1024 + 1023, margin=margin)
+    report = carried_programs.fit(root, limit=limit, margin=margin)
     assert report["cards"][CARD]["kept"] == ["spatial"] and sorted(p.name for p in folder.iterdir()) == [
         "e_spatial", "e_spatial_init", "manifest.txt"]
     report = carried_programs.fit(root, limit=base, margin=margin)  # no room at all
@@ -83,6 +84,24 @@ def test_a_later_keep_replaces_the_suites_it_names_and_keeps_those_answered_from
     assert report["cards"][CARD]["kept"] == ["spatial", "object", "goal"]
     assert sorted(p.name for p in folder.iterdir()) == ["e_goal", "e_object_new", "e_spatial", "manifest.txt"]
     assert (folder / "manifest.txt").read_text() == "spatial e_spatial\nobject e_object_new\ngoal e_goal\n"
+
+
+def test_each_cards_programs_are_fitted_to_the_room_alone(tmp_path):
+    """A call carries one card's folder (the card its kind is likeliest to get), so two
+    cards' programs that each fit are both kept, though together they would not."""
+    root = _repo(tmp_path)
+    h100, h200 = "NVIDIA_H100_80GB_HBM3", "NVIDIA_H200"
+    room = 1024 + 2048  # a manifest and one suite's two programs of 1024 B each
+    limit = carried_programs.tree_bytes(root) + carried_programs.file_cost(2000) + 100 + room
+    for card in (h100, h200):
+        report = carried_programs.keep(_tar(tmp_path / f"{card}.tar", {
+            "generation_programs.txt": b"spatial e_a e_b\nobject e_c\n", "card_slug": card.encode(),
+            "e_a": b"a" * 300, "e_b": b"b" * 300, "e_c": b"c" * 300}), root, limit=limit, margin=100)
+    assert {c: (r["kept"], r["dropped"], r["room_left_bytes"]) for c, r in report["cards"].items()} == {
+        h100: (["spatial"], [], 0), h200: (["spatial"], ["object"], 0)}  # H100's object was dropped by its keep
+    assert report["room_bytes"] == room
+    for card in (h100, h200):
+        assert sorted(p.name for p in (root / ".jaxcache" / card).iterdir()) == ["e_a", "e_b", "manifest.txt"]
 
 
 def test_keep_refuses_a_tar_that_is_not_a_watchs(tmp_path):
