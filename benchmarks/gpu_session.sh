@@ -31,7 +31,7 @@
 #     comes back, their figures do). (Every trained cell records the chunk diagnostics of
 #     its final checkpoint with its rows, flow's included: `paper_table.py`.)
 # Settings (environment): BUDGET (gpu-pilot, the grid's budget since session 35), SEEDS (42),
-# CELLS (flow,random), JOBS (2), CURVE (0), CURVE_K (the curves' Euler step counts, "10 1";
+# CELLS (flow,random; `data`: the demo dataset alone), JOBS (2), CURVE (0), CURVE_K (the curves' Euler step counts, "10 1";
 # empty: no curves, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
 # curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
 # pytest -k expression), NOISE0 (1), LOG (runs/session), RUNS (the grid's runs, datasets and
@@ -145,8 +145,17 @@ if [ "$GPU_TESTS" != 0 ]; then
   (python3 -m pytest -q -m gpu ${only[@]+"${only[@]}"} tests/test_expert.py tests/test_evaluate.py > "$LOG/gpu-tests.log" 2>&1 \
     && note "gpu tests passed" || note "gpu tests FAILED") &
 fi
-python3 benchmarks/paper_table.py run --budget "$BUDGET" --runs-dir "$RUNS" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" --deadline-s "$DEADLINE" \
-  --keep-every "$([ "$CURVE" = 1 ] && [ -n "$CURVE_K" ] && echo 2000 || echo 0)" --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
+if [ "$CELLS" = data ]; then
+  # The demo dataset alone, for a machine with too little time for a cell (the sizing table's
+  # 400-1,000-s row): it times the dataset's start and brings back the card's compiled
+  # generation programs (a watch packs them) for `carried_programs.py keep`.
+  mkdir -p "$RUNS/logs"
+  (t=$SECONDS; python3 benchmarks/paper_table.py _data --budget "$BUDGET" --runs-dir "$RUNS" > "$RUNS/logs/data-$BUDGET.log" 2>&1 \
+    && note "dataset done in $((SECONDS - t)) s" || { note "dataset FAILED (see $RUNS/logs/data-$BUDGET.log)"; exit 1; }) &
+else
+  python3 benchmarks/paper_table.py run --budget "$BUDGET" --runs-dir "$RUNS" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" --deadline-s "$DEADLINE" \
+    --keep-every "$([ "$CURVE" = 1 ] && [ -n "$CURVE_K" ] && echo 2000 || echo 0)" --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
+fi
 GRID=$!
 if [[ ",$CELLS," == *,flow,* || $CELLS == all ]] && { [ "$CURVE" = 1 ] || [ "$NOISE0" = 1 ]; }; then
   first_seed=${SEEDS%%,*}
@@ -173,7 +182,7 @@ b = p.BUDGETS['$BUDGET']; print(b['overrides']['train.steps'], p.budget_suites('
     fi) &
   fi
 fi
-wait $GRID && note "grid done" || note "grid: some cells failed (see $LOG/grid.log)"
+[ "$CELLS" = data ] || { wait $GRID && note "grid done" || note "grid: some cells failed (see $LOG/grid.log)"; }
 wait
 note "all done"
 touch "$LOG/DONE"

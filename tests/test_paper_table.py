@@ -659,6 +659,29 @@ def test_a_gpu_session_watch_reports_the_compilation_caches_size(tmp_path):
     assert f"compilation cache {cache}: 2 entries," in out.stdout and "largest (bytes): 5000 300" in out.stdout
 
 
+def test_a_gpu_session_with_cells_data_makes_the_dataset_alone_and_says_so(tmp_path):
+    """`CELLS=data` is the sizing table's run for a machine with too little time for a cell:
+    the demo dataset alone (here already present, so its process only checks it), no grid;
+    a dataset that fails is said to, not passed over."""
+    runs, log = tmp_path / "runs", tmp_path / "log"
+    (pt.data_dir(runs, "cpu") / "meta").mkdir(parents=True)
+    (pt.data_dir(runs, "cpu") / "meta" / "info.json").write_text('{"fps": 10, "features": {}}')
+
+    def session(budget):
+        env = {**{k: v for k, v in ENV.items() if k != "OUT"}, "LOG": str(log), "RUNS": str(runs), "BUDGET": budget,
+               "CELLS": "data", "GPU_TESTS": "0", "CARRIED": str(tmp_path / "none")}
+        shutil.rmtree(log, ignore_errors=True)
+        subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_session.sh")], env=env, check=True, timeout=300,
+                       capture_output=True)
+        return [line.split("] ", 1)[1] for line in (log / "session.log").read_text().splitlines()]
+
+    said = session("cpu")
+    assert re.fullmatch(r"dataset done in \d+ s", said[1]) and said[2:] == ["all done"], said
+    assert (log / "DONE").exists() and not (log / "grid.log").exists()
+    said = session("no-such-budget")
+    assert said[1:] == [f"dataset FAILED (see {runs}/logs/data-no-such-budget.log)", "all done"], said
+
+
 def test_a_gpu_session_watch_shows_the_datasets_compiles_and_finished_suites(tmp_path):
     """The demo dataset's log is read from a watch's reply: its compile lines and each
     suite's finished progress bar, once each, without the bars' redraws or CUDA's noise."""
