@@ -12,8 +12,8 @@
 #
 # It starts by copying the compiled demo-generation programs carried for this card's kind
 # (.jaxcache/<card>/, from `benchmarks/carried_programs.py keep`; the call must name
-# .jaxcache/<card> in its carry) into the compilation cache; a watch packs the ones the dataset's
-# generation wrote into $OUT/generation_programs.tar, for `carried_programs.py keep`.
+# .jaxcache/<card> in its carry) into the compilation cache; a watch packs the ones the
+# dataset's generation wrote into $OUT/generation_programs.tar, for `carried_programs.py keep`.
 #
 # What it runs, in order, with every program given an equal slice of the card's memory:
 #   * the GPU tests (tests marked `gpu`), beside the demo dataset's generation;
@@ -31,8 +31,8 @@
 #     comes back, their figures do). (Every trained cell records the chunk diagnostics of
 #     its final checkpoint with its rows, flow's included: `paper_table.py`.)
 # Settings (environment): BUDGET (gpu-pilot, the grid's budget since session 35), SEEDS (42),
-# CELLS (flow,random; `data`: the demo dataset alone), JOBS (2), CURVE (0), CURVE_K (the curves' Euler step counts, "10 1";
-# empty: no curves, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
+# CELLS (flow,random; `data`: the demo dataset alone), JOBS (2), CURVE (0), CURVE_K (the
+# curves' Euler step counts, "10 1"; empty: no curves, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
 # curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
 # pytest -k expression), NOISE0 (1), LOG (runs/session), RUNS (the grid's runs, datasets and
 # logs: runs/paper), CARRIED (.jaxcache), DEADLINE (seconds from the start:
@@ -65,8 +65,9 @@ card_slug() {
 }
 # The demo generation's compiled programs carried from an earlier machine of this card's
 # kind (`benchmarks/carried_programs.py keep` puts them in .jaxcache/<card>/; name that
-# folder in the call's carry, for the card the call's kind is likeliest to get): copied into the cache before anything compiles, so the dataset's
-# four MJX rollouts (92-181 s to compile on a fresh H100) load instead.
+# folder in the call's carry, for the card the call's kind is likeliest to get): copied into
+# the cache before anything compiles, so the dataset's MJX rollouts (87-181 s to compile on a
+# fresh H100 or H200) load instead.
 carry_in() {
   local from=${CARRIED:-.jaxcache}/$(card_slug) n
   n=$(ls "$from"/*-cache 2>/dev/null | wc -l)

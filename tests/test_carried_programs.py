@@ -91,7 +91,7 @@ def test_each_cards_programs_are_fitted_to_the_room_alone(tmp_path):
     cards' programs that each fit are both kept, though together they would not."""
     root = _repo(tmp_path)
     h100, h200 = "NVIDIA_H100_80GB_HBM3", "NVIDIA_H200"
-    room = 1024 + 2048  # a manifest and one suite's two programs of 1024 B each
+    room = 1024 + 2048  # a manifest and one suite's two programs, each counted as 1024 B
     limit = carried_programs.tree_bytes(root) + carried_programs.file_cost(2000) + 100 + room
     for card in (h100, h200):
         report = carried_programs.keep(_tar(tmp_path / f"{card}.tar", {
