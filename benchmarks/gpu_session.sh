@@ -32,8 +32,8 @@
 #     its final checkpoint with its rows, flow's included: `paper_table.py`.)
 # Settings (environment): BUDGET (gpu-pilot, the grid's budget since session 35), SEEDS (42),
 # CELLS (flow,random; `data`: the demo dataset alone), JOBS (2), CURVE (0), CURVE_K (the
-# curves' Euler step counts, "10 1"; empty: no curves, and no checkpoints kept along the way), CURVE_STEPS (the checkpoints the
-# curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
+# curves' Euler step counts, "10 1"; empty: no curves, and no checkpoints kept along the
+# way), CURVE_STEPS (the checkpoints the curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
 # pytest -k expression), NOISE0 (1), LOG (runs/session), RUNS (the grid's runs, datasets and
 # logs: runs/paper), CARRIED (.jaxcache), DEADLINE (seconds from the start:
 # 0, none; else `paper_table.py --deadline-s`, which cuts the running cell furthest from
@@ -55,6 +55,7 @@ BUDGET=${BUDGET:-gpu-pilot} SEEDS=${SEEDS:-42} CELLS=${CELLS:-flow,random} JOBS=
 CURVE=${CURVE:-0} CURVE_K=${CURVE_K-10 1} CURVE_STEPS=${CURVE_STEPS:-all} NOISE0=${NOISE0:-1}
 GPU_TESTS=${GPU_TESTS:-1} DEADLINE=${DEADLINE:-0} RUNS=${RUNS:-runs/paper}
 mkdir -p "$LOG"
+data_log=$RUNS/logs/data-$BUDGET.log  # the demo dataset's (paper_table.py names it so)
 cache=${DRIFTJAX_JAX_CACHE:-$HOME/.cache/driftjax/jax}
 # The card's name as a folder name ("NVIDIA_H100_80GB_HBM3"; "cpu" without one): a compiled
 # program serves only the card kind it was compiled for.
@@ -91,7 +92,7 @@ if [ "${1:-}" = watch ]; then
     # The cache entries the demo generation wrote, each named in its data log beside its
     # suite: packed (they do not compress) for `benchmarks/carried_programs.py keep`.
     manifest=$LOG/generation_programs.txt
-    tr '\r' '\n' 2>/dev/null < "$RUNS/logs/data-$BUDGET.log" |
+    tr '\r' '\n' 2>/dev/null < "$data_log" |
       sed -n "s/^\([A-Za-z0-9_]*\)'s generation rollout compiled at [0-9]* s (cache entry \(.*\))$/\1 \2/p" > "$manifest"
     if [ -s "$manifest" ]; then
       card_slug > "$LOG/card_slug"
@@ -106,8 +107,7 @@ if [ "${1:-}" = watch ]; then
   done
   # The demo dataset's log: its compiles (each suite's and all four's) and each suite's
   # finished progress bar, without the bars' redraws.
-  data="$RUNS/logs/data-$BUDGET.log"
-  [ -f "$data" ] && { echo "== $data"; tr '\r' '\n' < "$data" | grep -a -i "compil\|not found\|100%|" |
+  [ -f "$data_log" ] && { echo "== $data_log"; tr '\r' '\n' < "$data_log" | grep -a -i "compil\|not found\|100%|" |
     grep -v -i "warp\|cuda_timer" | awk '!seen[$0]++' | tail -12; }
   nvidia-smi --query-gpu=name,utilization.gpu,memory.used --format=csv 2>/dev/null
   # How big the compiled programs are (whether carrying some to the next machine would fit
@@ -151,8 +151,8 @@ if [ "$CELLS" = data ]; then
   # 400-1,000-s row): it times the dataset's start and brings back the card's compiled
   # generation programs (a watch packs them) for `carried_programs.py keep`.
   mkdir -p "$RUNS/logs"
-  (t=$SECONDS; python3 benchmarks/paper_table.py _data --budget "$BUDGET" --runs-dir "$RUNS" > "$RUNS/logs/data-$BUDGET.log" 2>&1 \
-    && note "dataset done in $((SECONDS - t)) s" || { note "dataset FAILED (see $RUNS/logs/data-$BUDGET.log)"; exit 1; }) &
+  (t=$SECONDS; python3 benchmarks/paper_table.py _data --budget "$BUDGET" --runs-dir "$RUNS" > "$data_log" 2>&1 \
+    && note "dataset done in $((SECONDS - t)) s" || { note "dataset FAILED (see $data_log)"; exit 1; }) &
 else
   python3 benchmarks/paper_table.py run --budget "$BUDGET" --runs-dir "$RUNS" --seeds "$SEEDS" --cells "$CELLS" --jobs "$JOBS" --deadline-s "$DEADLINE" \
     --keep-every "$([ "$CURVE" = 1 ] && [ -n "$CURVE_K" ] && echo 2000 || echo 0)" --results "$LOG/paper_grid.jsonl" > "$LOG/grid.log" 2>&1 &
