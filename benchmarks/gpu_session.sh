@@ -33,13 +33,14 @@
 # Settings (environment): BUDGET (gpu-pilot, the grid's budget since session 35), SEEDS (42),
 # CELLS (flow,random; `data`: the demo dataset alone), JOBS (2), CURVE (0), CURVE_K (the
 # curves' Euler step counts, "10 1"; empty: no curves, and no checkpoints kept along the
-# way), CURVE_STEPS (the checkpoints the curves evaluate: all, or e.g. 4000,8000), GPU_TESTS (1: all GPU tests, 0: none, else a
-# pytest -k expression), NOISE0 (1), LOG (runs/session), RUNS (the grid's runs, datasets and
-# logs: runs/paper), CARRIED (.jaxcache), DEADLINE (seconds from the start:
-# 0, none; else `paper_table.py --deadline-s`, which cuts the running cell furthest from
-# done when the cells together would end past it, so the others do: set it to the device
-# time left at the first call less ~120 s, for the machine's start and the last watch;
-# once a reply gives the device time left, `deadline SECONDS` moves it to that less ~60 s).
+# way), CURVE_STEPS (the checkpoints the curves evaluate: all, or e.g. 4000,8000),
+# GPU_TESTS (1: all GPU tests, 0: none, else a pytest -k expression), NOISE0 (1), LOG
+# (runs/session), RUNS (the grid's runs, datasets and logs: runs/paper), CARRIED
+# (.jaxcache), DEADLINE (seconds from the start: 0, none; else `paper_table.py
+# --deadline-s`, which cuts the running cell furthest from done when the cells together
+# would end past it, so the others do: set it to the device time left at the first call
+# less ~120 s, for the machine's start and the last watch; once a reply gives the device
+# time left, `deadline SECONDS` moves it to that less ~60 s).
 # `$LOG/DONE` appears when all is finished. A `watch` with BUDGET unset reads the budget the
 # session was started with ($LOG/budget), so later calls need not repeat it; so do
 # `deadline SECONDS` and `cut CELLS SEEDS`, which asks the running grid to kill those
