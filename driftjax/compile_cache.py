@@ -88,16 +88,25 @@ def start_compiles(jobs, *, max_workers: int | None = None) -> list[concurrent.f
     ``jobs``: ``(jitted_fn, example_args)`` pairs. XLA releases the GIL while it compiles, so
     programs that each take tens of seconds (an MJX suite's rollout scan) compile together
     on a many-core host instead of one after another, and the caller can run the first
-    program while the others still compile. One future per job; its result is the
-    ahead-of-time ``Compiled`` executable (call it with arguments of the example's shapes
-    and dtypes) or ``None`` where lowering or compiling failed: that is reported as a
-    warning, and the caller falls back to the ordinary jitted call, which raises the real
-    error. The persistent cache, when on, stores them as usual.
+    program while the others still compile. Lowering (tracing the Python function) holds the
+    GIL, so the jobs are lowered one after another, in their order, on one thread, and each
+    is compiled as soon as it is lowered: the first program is ready after its own lowering,
+    not after all of them (lowered in threads, the four MJX suites' rollouts interleave and
+    are all lowered together at the end). In order, a program is also the same from run to
+    run: lowered in threads, the shared helper functions' names in the MJX rollouts depended
+    on how the threads interleaved, so their cache keys could change (docs/results.md,
+    "Lowering the generation's rollouts in order").
+
+    One future per job; its result is the ahead-of-time ``Compiled`` executable (call it
+    with arguments of the example's shapes and dtypes) or ``None`` where lowering or
+    compiling failed: that is reported as a warning, and the caller falls back to the
+    ordinary jitted call, which raises the real error. The persistent cache, when on, stores
+    them as usual.
     """
 
-    def compile_one(fn, args):
+    def compile_one(lowering: concurrent.futures.Future):
         try:
-            return fn.lower(*args).compile()
+            return lowering.result().compile()
         except Exception as err:  # noqa: BLE001 - an optimization must not change behaviour
             warnings.warn(f"ahead-of-time compile skipped: {type(err).__name__}: {err}", RuntimeWarning,
                           stacklevel=2)
@@ -106,9 +115,12 @@ def start_compiles(jobs, *, max_workers: int | None = None) -> list[concurrent.f
     jobs = list(jobs)
     if not jobs:
         return []
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers or len(jobs))
-    futures = [pool.submit(compile_one, fn, args) for fn, args in jobs]
-    pool.shutdown(wait=False)  # the submitted compiles run on; the threads end with them
+    lowerer = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="driftjax-lower")
+    compilers = concurrent.futures.ThreadPoolExecutor(max_workers or len(jobs), thread_name_prefix="driftjax-compile")
+    lowerings = [lowerer.submit(fn.lower, *args) for fn, args in jobs]  # one worker: in order
+    futures = [compilers.submit(compile_one, lowering) for lowering in lowerings]
+    lowerer.shutdown(wait=False)  # the submitted work runs on; the threads end with it
+    compilers.shutdown(wait=False)
     return futures
 
 

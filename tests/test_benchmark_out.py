@@ -10,6 +10,7 @@ FOLDER_OUT_SCRIPTS = {
     "amplitude_probe": (["--checkpoint", "run", "--diagnostics", "d.json"], ["probe"]),
     "env_throughput": ([], ["bench"]),
     "eval_throughput": ([], ["random_policy_of"]),
+    "generation_ready": (["--lower-only", "order"], ["time_lowering"]),
     "latency": ([], ["bench_config"]),
     "learning_curve": (["--checkpoint", "run"], ["learning_curve"]),
     "pdtd_loss": ([], ["_time"]),

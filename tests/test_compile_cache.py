@@ -21,6 +21,42 @@ def test_compile_in_parallel_returns_working_executables_and_reports_failures():
     assert compile_in_parallel([]) == []
 
 
+def test_start_compiles_lowers_in_order_and_compiles_each_as_soon_as_it_is_lowered():
+    """Lowering holds the GIL, so `start_compiles` lowers the jobs one at a time in their
+    order: the first program is compiled and ready while a later job is still lowering."""
+    import threading
+
+    from driftjax.compile_cache import start_compiles
+
+    args = (jnp.ones(4),)
+    log, inside, later_may_finish = [], [], threading.Event()
+
+    class Recorded:
+        def __init__(self, k):
+            self.k, self.fn = k, jax.jit(lambda x, k=k: x * k)
+
+        def lower(self, *a):
+            inside.append(self.k)
+            assert len(inside) == 1, f"lowerings overlap: {inside}"  # a failed lowering: that future is None
+            log.append(("start", self.k))
+            if self.k == 2:  # held until the test has seen job 0 compiled
+                assert later_may_finish.wait(60), "job 0 never compiled while job 2 lowered"
+            lowered = self.fn.lower(*a)
+            log.append(("end", self.k))
+            inside.remove(self.k)
+            return lowered
+
+    futures = start_compiles([(Recorded(k), args) for k in range(4)], max_workers=2)
+    first = futures[0].result(timeout=60)
+    assert not futures[2].done() and not futures[3].done()
+    later_may_finish.set()
+    compiled = [f.result(timeout=60) for f in futures]
+    assert first is compiled[0] and all(c is not None for c in compiled)
+    assert log == [(what, k) for k in range(4) for what in ("start", "end")]
+    for k, c in enumerate(compiled):
+        np.testing.assert_allclose(np.asarray(c(*args)), float(k))
+
+
 def test_call_compiled_falls_back_to_the_jitted_function():
     fn = jax.jit(lambda x: x * 2)
     (compiled,) = compile_in_parallel([(fn, (jnp.ones(4),))])

@@ -46,13 +46,10 @@ def _make_rollout(suite: tt.Suite, num_steps: int, images: bool):
   return jax.jit(lambda t, i, k: ex.rollout(suite, t, i, k, num_steps, images=images))
 
 
-def start_compiling_generation(suite_names, image_size: int, batch_size: int = 50) -> dict:
-  """Starts compiling the generation rollouts of several suites side by side (one thread
-  each) and returns at once: suite name -> future of the executable (``None`` where the
-  compile failed) for ``generate_suite(..., compiled_rollout=...)``. A suite's generation can
-  start on the accelerator while the others still compile on the host."""
-  from driftjax.compile_cache import start_compiles
-
+def generation_jobs(suite_names, image_size: int, batch_size: int = 50) -> list:
+  """The generation rollouts of several suites with example arguments: one
+  ``(jitted_fn, (task_ids (B,), initial states, keys (B,)))`` pair per suite, in the given
+  order, as `start_compiling_generation` compiles them (``B = batch_size`` episodes)."""
   jobs = []
   for name in suite_names:
     suite = tt.make_suite(name, image_size)
@@ -60,7 +57,18 @@ def start_compiling_generation(suite_names, image_size: int, batch_size: int = 5
     keys = jax.random.split(jax.random.key(0), batch_size)
     inits = jax.jit(jax.vmap(suite.sample_init))(keys, tids)
     jobs.append((_make_rollout(suite, suite.max_steps, images=True), (tids, inits, keys)))
-  return dict(zip(suite_names, start_compiles(jobs)))
+  return jobs
+
+
+def start_compiling_generation(suite_names, image_size: int, batch_size: int = 50) -> dict:
+  """Starts compiling the generation rollouts of several suites side by side (lowered one
+  after another in the given order, each compiled in a thread of its own) and returns at
+  once: suite name -> future of the executable (``None`` where the compile failed) for
+  ``generate_suite(..., compiled_rollout=...)``. A suite's generation can start on the
+  accelerator while the later ones still lower and compile on the host."""
+  from driftjax.compile_cache import start_compiles
+
+  return dict(zip(suite_names, start_compiles(generation_jobs(suite_names, image_size, batch_size))))
 
 
 def episodes_from_traj(traj: dict, max_len: int | None = None):
