@@ -237,7 +237,6 @@ class Suite:
     """Differential IK: (7,) normalized action -> (8,) actuator targets (pure)."""
     action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
     pos = d.site_xpos[self.site_id]
-    rot = d.site_xmat[self.site_id].reshape(3, 3)
     target = jnp.clip(pos + POS_SCALE * action[:3], WORKSPACE_LO, WORKSPACE_HI)
     err = jnp.concatenate([target - pos, ROT_SCALE * action[3:6]])
     jacp, jacr = mjx.jac(self.mjx_model, d, pos, self.hand_body)
