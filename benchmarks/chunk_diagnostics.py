@@ -336,7 +336,7 @@ def format_table(result: dict) -> str:
         lines.append(f"| {name} | " + " | ".join(_cell(result[k][d]) for k in keys) + f" | {energy} | "
                      f"{result['pdtd_demo_distance_ratio'][d]:.2f} | {weights(result['pdtd_demo_weight'][d])} | "
                      f"{_cell(ruler[d])} | {_cell(share[d])} |")
-    lines.append(f"| all (one chunk-wise group) |" + " |" * (len(keys) + 1) +
+    lines.append("| all (one chunk-wise group) |" + " |" * (len(keys) + 1) +
                  f" {result['chunk_demo_distance_ratio'][0]:.2f} | {weights(result['chunk_demo_weight'][0])} | | |")
     swap = result.get("instruction_swap")
     if swap:
