@@ -44,7 +44,6 @@ def main(argv=None) -> dict:
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     name = f"lower_{args.lower_only}.json" if args.lower_only else f"generation_ready_{args.tag}.json"
-    out = output_dir(args.out, name)
     if args.cache:
         os.environ["DRIFTJAX_JAX_CACHE"] = args.cache
 
@@ -59,6 +58,7 @@ def main(argv=None) -> dict:
     unknown = [s for s in suites if s not in tabletop.SUITE_NAMES]
     if unknown:
         raise SystemExit(f"--suites: unknown {unknown}; expected names from {tabletop.SUITE_NAMES} or all")
+    out = output_dir(args.out, name)  # after the checks: a refused run leaves no folder behind
     device = jax.devices()[0].device_kind
     print(f"imports {time.perf_counter() - t_import:.1f} s; cache {cache}; {device}", flush=True)
 

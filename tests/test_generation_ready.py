@@ -38,3 +38,4 @@ def test_lowering_a_real_suite_and_refusing_an_unknown_one(tmp_path):
     assert saved["lowered_s"]["spatial"] > 0 and saved["module_chars"]["spatial"] > 100_000
     with pytest.raises(SystemExit, match="unknown"):
         bench.main(["--suites", "spatial,kitchen", "--lower-only", "order", "--out", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()
