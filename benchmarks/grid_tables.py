@@ -164,7 +164,7 @@ DIAGNOSTIC_FIGURES = (
 
 def diagnostics_tables(agg: dict, names: tuple[str, ...]) -> str:
     """Markdown: for each of ``DIAGNOSTIC_FIGURES`` a table of rows × action channels, the
-    mean over the seeds whose record has a diagnosis (listed in the last column); a figure
+    mean over the seeds whose diagnosis has that figure (listed in the last column); a figure
     no diagnosis has (older reports lack the newer ones) is left out, and "" when no row has
     a diagnosis."""
     present = [n for n in names if agg.get(n, {}).get("diagnostics")]
@@ -179,12 +179,15 @@ def diagnostics_tables(agg: dict, names: tuple[str, ...]) -> str:
             continue
         lines = [f"{title[0].upper()}{title[1:]}.", "", head, "|" + "---|" * (head.count("|") - 1)]
         for name in present:
-            per_seed = [figure(d) for d in agg[name]["diagnostics"]]
+            # Name only the seeds whose report has this figure: an older report diagnosed the
+            # cell but lacks the newer figures, and the mean is over the seeds named here.
+            per_seed = {d["seed"]: figure(d) for d in agg[name]["diagnostics"]}
+            per_seed = {s: v for s, v in per_seed.items() if v is not None}
             cells = []
             for i in range(len(channels)):
-                vals = [v[i] for v in per_seed if v is not None and v[i] is not None]
+                vals = [v[i] for v in per_seed.values() if v[i] is not None]
                 cells.append(f"{statistics.fmean(vals):.2f}" if vals else "—")
-            seeds = ",".join(str(s) for s in sorted(d["seed"] for d in agg[name]["diagnostics"]))
+            seeds = ",".join(str(s) for s in sorted(per_seed)) or "—"
             lines.append(f"| {by_name[name].label} | " + " | ".join(cells) + f" | {seeds} |")
         out.append("\n".join(lines))
     return "\n\n".join(out)

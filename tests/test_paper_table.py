@@ -417,7 +417,7 @@ def test_diagnostics_tables_average_each_channel_over_the_seeds_that_have_one(mo
     amplitude, nearest, effect = text.split("\n\n")[1::2]  # no report has the gradient share: left out
     assert "| DriftingVLA (PDTD) | 0.30 | 1.00 | 42,43 |" in amplitude and "flow" not in amplitude
     assert "| DriftingVLA (PDTD) | 0.50 | — | 42,43 |" in nearest  # a zero denominator is undefined
-    assert "| DriftingVLA (PDTD) | 0.50 | — | 42,43 |" in effect
+    assert "| DriftingVLA (PDTD) | 0.50 | — | 42 |" in effect  # seed 43's report has no effect
     assert pt.diagnostics_tables(pt.aggregate(records[3:], "gpu"), pt.MAIN_ROWS) == ""
 
     import chunk_diagnostics
