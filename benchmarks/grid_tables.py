@@ -181,8 +181,7 @@ def diagnostics_tables(agg: dict, names: tuple[str, ...]) -> str:
         for name in present:
             # Name only the seeds whose report has this figure: an older report diagnosed the
             # cell but lacks the newer figures, and the mean is over the seeds named here.
-            per_seed = {d["seed"]: figure(d) for d in agg[name]["diagnostics"]}
-            per_seed = {s: v for s, v in per_seed.items() if v is not None}
+            per_seed = {d["seed"]: v for d in agg[name]["diagnostics"] if (v := figure(d)) is not None}
             cells = []
             for i in range(len(channels)):
                 vals = [v[i] for v in per_seed.values() if v[i] is not None]
