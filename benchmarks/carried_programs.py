@@ -20,14 +20,21 @@ empty cache, and a call carries at most 64 MiB of working tree, packages include
 Each card's folder is fitted to the room on its own, as it travels alone. ``fit`` drops
 programs again when the tree has grown past the room; run it before a call.
 
+Each suite's key and the parts jax hashed into it (the computation, the backend's version,
+the accelerator's config, ...) come in the data log too and are kept beside the programs
+(``keys.txt``); ``compare`` sets a machine's against the carried ones, and `gpu_session.sh
+watch` prints it: which programs loaded, and for those that missed, what differed.
+
 usage: python benchmarks/carried_programs.py keep runs/cpu43/N/generation_programs.tar
        python benchmarks/carried_programs.py fit
+       python benchmarks/carried_programs.py compare .jaxcache/NVIDIA_H100_80GB_HBM3 runs/paper/logs/data-gpu-pilot.log
 """
 
 from __future__ import annotations
 
 import argparse
 import pathlib
+import re
 import subprocess
 import sys
 import tarfile
@@ -37,6 +44,8 @@ LIMIT_BYTES = 64 * 2**20  # what one device call carries: tree, untracked files 
 MARGIN_BYTES = 2**19  # the tree may grow a little between `fit` and a call: run `fit` just before
 CARRIED = (".whl",)  # the other carried paths (benchmarks/device_site.sh's packages)
 MANIFEST = "manifest.txt"  # "<suite> <entry> [<entry> ...]" per line, in generation order
+KEYS = "keys.txt"  # the data log's key lines of the kept programs ("<suite>'s generation cache key ...")
+KEY_LINE = re.compile(r"^([A-Za-z0-9_]+)'s generation cache key ([0-9a-f]+): (.*)$")  # driftjax.train.KEY_LINE
 
 
 def file_cost(size: int) -> int:
@@ -76,6 +85,59 @@ def read_manifest(folder: pathlib.Path) -> list[tuple[str, list[str]]]:
     return sorted(rows.items(), key=lambda row: rank.get(row[0], len(rank)))
 
 
+def parse_keys(text: str) -> dict[str, tuple[str, dict[str, str]]]:
+    """``{suite: (digest, {part: its first hex digits})}`` from the key lines of a data log
+    or a ``keys.txt`` (a suite's last line wins; lines that are not key lines are skipped)."""
+    keys = {}
+    for line in text.replace("\r", "\n").splitlines():
+        if match := KEY_LINE.match(line.strip()):
+            suite, digest, parts = match.groups()
+            keys[suite] = (digest, dict(part.rsplit(" ", 1) for part in parts.split(", ") if " " in part))
+    return keys
+
+
+def key_lines(text: str, suites) -> list[str]:
+    """The key lines of ``text`` (each ending in a newline) whose suite is in ``suites``."""
+    return [line.strip() + "\n" for line in text.replace("\r", "\n").splitlines()
+            if (match := KEY_LINE.match(line.strip())) and match.group(1) in suites]
+
+
+def prune_keys(folder: pathlib.Path, suites) -> None:
+    """Keeps the key lines of ``suites`` only (those whose programs the folder still holds)."""
+    if (folder / KEYS).is_file():
+        (folder / KEYS).write_text("".join(key_lines((folder / KEYS).read_text(), set(suites))))
+
+
+def entry_digest(entry: str) -> str:
+    """The key's digest in a cache entry's name (``jit__lambda-<digest>-cache``)."""
+    return entry.removesuffix("-cache").rsplit("-", 1)[-1]
+
+
+def compare(carried: pathlib.Path, log_text: str) -> list[str]:
+    """One line per suite the data log keyed: whether this machine's key is the carried
+    program's (it loaded), and if not, which parts of the key differ; where the carried
+    programs' parts were not kept (before session 50), only that it missed."""
+    carried_keys = parse_keys((carried / KEYS).read_text()) if (carried / KEYS).is_file() else {}
+    manifest = parse_manifest((carried / MANIFEST).read_text()) if (carried / MANIFEST).is_file() else {}
+    lines = []
+    for suite, (digest, parts) in parse_keys(log_text).items():
+        if not manifest.get(suite):  # a key line alone carries no program
+            lines.append(f"{suite}: nothing carried")
+            continue
+        # Without the parts (kept before session 50), any of the suite's entries may be its rollout's.
+        old_digests, old_parts = {entry_digest(entry) for entry in manifest[suite]}, {}
+        if suite in carried_keys:
+            old_digests, old_parts = {carried_keys[suite][0]}, carried_keys[suite][1]
+        if digest in old_digests:
+            lines.append(f"{suite}: same key as the carried program's: loaded from the cache")
+        elif old_parts:
+            differ = [p for p in dict.fromkeys([*old_parts, *parts]) if old_parts.get(p) != parts.get(p)]
+            lines.append(f"{suite}: missed the carried program; the keys differ in {', '.join(differ) or 'no part'}")
+        else:
+            lines.append(f"{suite}: missed the carried program (its key's parts were not kept)")
+    return lines
+
+
 def manifest_text(rows) -> str:
     """``rows``: ``(suite, [entry, ...])`` pairs, as manifest lines."""
     return "".join(f"{suite} {' '.join(entries)}\n" for suite, entries in rows)
@@ -108,14 +170,16 @@ def fit(root: pathlib.Path, limit: int = LIMIT_BYTES, margin: int = MARGIN_BYTES
         rows = [(suite, [e for e in entries if (card / e).is_file()]) for suite, entries in read_manifest(card)]
         rows = [row for row in rows if row[1]]
         sizes = [sum(_size(card / e) for e in entries) for _, entries in rows]
-        manifest = file_cost(len(manifest_text(rows)))  # it travels too (the kept rows' is no longer)
+        # the manifest travels too (the kept rows' is no longer), and the keys' few lines
+        manifest = file_cost(len(manifest_text(rows))) + _size(card / KEYS)
         kept = programs_that_fit(sizes, max(room - manifest, 0))
-        keeps = {MANIFEST} | {e for _, entries in rows[:kept] for e in entries}
+        keeps = {MANIFEST, KEYS} | {e for _, entries in rows[:kept] for e in entries}
         for path in card.iterdir():  # a dropped suite's entries, and any the manifest does not name
             if path.name not in keeps:
                 path.unlink()
         write_manifest(card, rows[:kept])
-        used = sum(sizes[:kept]) + _size(card / MANIFEST)
+        prune_keys(card, {suite for suite, _ in rows[:kept]})
+        used = sum(sizes[:kept]) + _size(card / MANIFEST) + _size(card / KEYS)
         report["cards"][card.name] = {"kept": [s for s, _ in rows[:kept]], "dropped": [s for s, _ in rows[kept:]],
                                       "bytes": sum(sizes[:kept]), "room_left_bytes": room - used}
     return report
@@ -145,6 +209,14 @@ def keep(tar_path: pathlib.Path, root: pathlib.Path, limit: int = LIMIT_BYTES, m
             if member.name in entries and member.isfile():
                 (folder / member.name).write_bytes(tar.extractfile(member).read())
         write_manifest(folder, rows.items())
+        # Each program's key, part by part (since session 50): the new suites' replace theirs.
+        older = key_lines((folder / KEYS).read_text(), set(rows) - set(new)) if (folder / KEYS).is_file() else []
+        fresh = key_lines(tar.extractfile("generation_keys.txt").read().decode(), set(new)) \
+            if "generation_keys.txt" in names else []
+        if older or fresh:
+            (folder / KEYS).write_text("".join(older + fresh))
+        elif (folder / KEYS).is_file():
+            (folder / KEYS).unlink()
     return fit(root, limit, margin)
 
 
@@ -165,11 +237,18 @@ def main(argv=None) -> None:
     k = sub.add_parser("keep", help="unpack a watch's generation_programs.tar into .jaxcache/<card>/, then fit")
     k.add_argument("tar", type=pathlib.Path)
     sub.add_parser("fit", help="drop carried programs until the call fits its 64 MiB")
+    c = sub.add_parser("compare", help="whether a data log's generation keys are the carried programs'")
+    c.add_argument("carried", type=pathlib.Path, help=".jaxcache/<card>: the carried programs' folder")
+    c.add_argument("data_log", type=pathlib.Path)
     for p in sub.choices.values():
         p.add_argument("--root", type=pathlib.Path, default=ROOT)
         p.add_argument("--limit-bytes", type=int, default=LIMIT_BYTES)
         p.add_argument("--margin-bytes", type=int, default=MARGIN_BYTES)
     args = parser.parse_args(argv)
+    if args.command == "compare":
+        lines = compare(args.carried, args.data_log.read_text(errors="replace"))
+        print("\n".join(lines) if lines else f"{args.data_log}: no generation cache keys logged")
+        return
     if args.command == "keep":
         report = keep(args.tar, args.root, args.limit_bytes, args.margin_bytes)
     else:

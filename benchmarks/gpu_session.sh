@@ -95,11 +95,13 @@ if [ "${1:-}" = watch ]; then
     manifest=$LOG/generation_programs.txt
     tr '\r' '\n' 2>/dev/null < "$data_log" |
       sed -n "s/^\([A-Za-z0-9_]*\)'s generation rollout compiled at [0-9]* s (cache entry \(.*\))$/\1 \2/p" > "$manifest"
+    # Each suite's key, part by part (kept beside the programs: `carried_programs.py compare`).
+    tr '\r' '\n' 2>/dev/null < "$data_log" | grep -a "'s generation cache key " > "$LOG/generation_keys.txt"
     if [ -s "$manifest" ]; then
       card_slug > "$LOG/card_slug"
       entries=$(cut -d' ' -f2- "$manifest" | tr ' ' '\n' | while read -r e; do [ -f "$cache/$e" ] && echo "$e"; done)
       [ -n "$entries" ] && tar cf "$OUT/generation_programs.tar" -C "$LOG" generation_programs.txt card_slug \
-        -C "$cache" $entries
+        $([ -s "$LOG/generation_keys.txt" ] && echo generation_keys.txt) -C "$cache" $entries
     fi
   fi
   cat "$LOG/card.txt" "$LOG/session.log" 2>/dev/null
@@ -110,6 +112,10 @@ if [ "${1:-}" = watch ]; then
   # finished progress bar, without the bars' redraws.
   [ -f "$data_log" ] && { echo "== $data_log"; tr '\r' '\n' < "$data_log" | grep -a -i "compil\|not found\|100%|" |
     grep -v -i "warp\|cuda_timer" | awk '!seen[$0]++' | tail -12; }
+  # Whether the carried programs loaded, and where one missed, which parts of its key differ.
+  carried_dir=${CARRIED:-.jaxcache}/$(card_slug)
+  [ -d "$carried_dir" ] && [ -f "$data_log" ] && grep -q -a "'s generation cache key " "$data_log" &&
+    { echo "== carried programs"; python3 benchmarks/carried_programs.py compare "$carried_dir" "$data_log"; }
   nvidia-smi --query-gpu=name,utilization.gpu,memory.used --format=csv 2>/dev/null
   # How big the compiled programs are (whether carrying some to the next machine would fit
   # the 64 MiB a call carries): entries, total, the largest.
@@ -138,7 +144,10 @@ fi
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.18}
 note() { echo "[$(date +%T)] $*" >> "$LOG/session.log"; }
-nvidia-smi -L > "$LOG/card.txt" 2>&1
+# The card and the machine's driver: a program compiled on one card loads on another only
+# where jax's key for it is the same, and the key hashes the backend's version.
+{ nvidia-smi -L; nvidia-smi --query-gpu=driver_version,vbios_version,memory.total --format=csv,noheader; } \
+  > "$LOG/card.txt" 2>&1
 echo "$BUDGET" > "$LOG/budget"
 note "start: budget $BUDGET, cells $CELLS, seeds $SEEDS, $JOBS at a time, deadline ${DEADLINE} s (0: none)"
 carried=$(carry_in) && [ -n "$carried" ] && note "$carried"

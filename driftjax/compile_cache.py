@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import contextlib
 import functools
+import logging
 import os
+import re
 import threading
 import warnings
 
@@ -63,6 +66,90 @@ class CacheWrites:
             return new
 
 
+@dataclasses.dataclass
+class CacheKey:
+    """One persistent-cache key, as jax computed it: ``digest`` names the entry's file
+    (``<program>-<digest>-cache``), and ``parts`` gives, for each thing jax hashes into it
+    ("computation", "jax_lib version", "backend version", "XLA flags", "compile_options",
+    "accelerator_config", ...), that part's own sha256 in hex. Two machines' keys for one
+    program differ where their parts do: that says why a carried program missed."""
+
+    digest: str = ""
+    parts: dict = dataclasses.field(default_factory=dict)
+
+    def describe(self, width: int = 8) -> str:
+        """``"computation 9f0d3452, jax_lib version 40d13e87, ..."``: each part's digest cut
+        to ``width`` hex digits, in jax's order."""
+        return ", ".join(f"{name} {digest[:width]}" for name, digest in self.parts.items())
+
+
+class _KeyRecorder(logging.Handler):
+    """Hands the key parts jax logs at debug level (``jax._src.cache_key``: "get_cache_key
+    hash of serialized <part>: <hex>", then the key so far) to the capture of the thread
+    that computed them: side-by-side compiles each get their own keys."""
+
+    PART = re.compile(r"get_cache_key hash of serialized (.+): ([0-9a-f]+)$")
+    SO_FAR = re.compile(r"get_cache_key hash after serializing (.+): ([0-9a-f]+)$")
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.local = threading.local()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        sink = getattr(self.local, "sink", None)
+        if sink is None:
+            return
+        message = record.getMessage()
+        if part := self.PART.match(message):
+            name, digest = part.groups()
+            if name == "computation" or not sink:  # a key's first part: a new key
+                sink.append(CacheKey())
+            sink[-1].parts[name] = digest
+        elif (so_far := self.SO_FAR.match(message)) and sink:
+            sink[-1].digest = so_far.group(2)  # after the last part: the key itself
+
+
+_KEY_LOGGER = logging.getLogger("jax._src.cache_key")
+_key_recorder = _KeyRecorder()
+_key_captures = 0  # captures open now, any thread; guarded by _key_lock
+_key_lock = threading.Lock()
+_key_logger_state = None  # (level, propagate) before the first open capture
+
+
+@contextlib.contextmanager
+def capture_cache_keys(into: list | None = None):
+    """Within the block, the persistent-cache keys this thread computes (one `CacheKey` per
+    program it compiles with the cache on, hit or miss) are appended to the yielded list
+    (``into``, or a new one).
+
+    jax logs each key's parts only at debug level; while any capture is open that logger is
+    at debug and does not propagate, so nothing extra is printed. Where a jax version logs
+    no parts, the list stays empty."""
+    global _key_captures, _key_logger_state
+    keys: list[CacheKey] = [] if into is None else into
+    with _key_lock:
+        if _key_captures == 0:
+            _key_logger_state = (_KEY_LOGGER.level, _KEY_LOGGER.propagate)
+            _KEY_LOGGER.addHandler(_key_recorder)
+            _KEY_LOGGER.setLevel(logging.DEBUG)
+            _KEY_LOGGER.propagate = False
+        _key_captures += 1
+    outer = getattr(_key_recorder.local, "sink", None)
+    _key_recorder.local.sink = keys
+    try:
+        yield keys
+    finally:
+        _key_recorder.local.sink = outer
+        if outer is not None:
+            outer.extend(keys)
+        with _key_lock:
+            _key_captures -= 1
+            if _key_captures == 0:
+                _KEY_LOGGER.removeHandler(_key_recorder)
+                _KEY_LOGGER.setLevel(_key_logger_state[0])
+                _KEY_LOGGER.propagate = _key_logger_state[1]
+
+
 _CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
 _cache_hits = 0
 
@@ -82,7 +169,8 @@ def persistent_cache_hits() -> int:
     return _cache_hits
 
 
-def start_compiles(jobs, *, max_workers: int | None = None) -> list[concurrent.futures.Future]:
+def start_compiles(jobs, *, max_workers: int | None = None,
+                   cache_keys: list | None = None) -> list[concurrent.futures.Future]:
     """Starts compiling several jitted programs side by side and returns at once.
 
     ``jobs``: ``(jitted_fn, example_args)`` pairs. XLA releases the GIL while it compiles, so
@@ -102,23 +190,30 @@ def start_compiles(jobs, *, max_workers: int | None = None) -> list[concurrent.f
     compiling failed: that is reported as a warning, and the caller falls back to the
     ordinary jitted call, which raises the real error. The persistent cache, when on, stores
     them as usual.
+
+    ``cache_keys``: a list of one list per job; each job's compile appends the persistent-
+    cache keys it computed (`CacheKey`, `capture_cache_keys`) before its future is done.
     """
 
-    def compile_one(lowering: concurrent.futures.Future):
+    def compile_one(lowering: concurrent.futures.Future, keys: list | None):
         try:
-            return lowering.result().compile()
+            with capture_cache_keys(keys) if keys is not None else contextlib.nullcontext():
+                return lowering.result().compile()
         except Exception as err:  # noqa: BLE001 - an optimization must not change behaviour
             warnings.warn(f"ahead-of-time compile skipped: {type(err).__name__}: {err}", RuntimeWarning,
                           stacklevel=2)
             return None
 
     jobs = list(jobs)
+    if cache_keys is not None and len(cache_keys) != len(jobs):
+        raise ValueError(f"cache_keys has {len(cache_keys)} lists for {len(jobs)} jobs")
     if not jobs:
         return []
     lowerer = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="driftjax-lower")
     compilers = concurrent.futures.ThreadPoolExecutor(max_workers or len(jobs), thread_name_prefix="driftjax-compile")
     lowerings = [lowerer.submit(fn.lower, *args) for fn, args in jobs]  # one worker: in order
-    futures = [compilers.submit(compile_one, lowering) for lowering in lowerings]
+    sinks = cache_keys if cache_keys is not None else [None] * len(jobs)
+    futures = [compilers.submit(compile_one, lowering, keys) for lowering, keys in zip(lowerings, sinks)]
     lowerer.shutdown(wait=False)  # the submitted work runs on; the threads end with it
     compilers.shutdown(wait=False)
     return futures

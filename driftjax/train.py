@@ -405,6 +405,10 @@ def warn_if_other_demonstrator(path: pathlib.Path) -> str | None:
 # rest of the generation then runs on the accelerator): benchmarks/paper_table.py holds its
 # own compiles back until then, so they do not share the CPU with these.
 GENERATION_COMPILED = "compiled the generation rollouts"
+# How `_generate_demos` names each generation rollout's persistent-cache key and its parts
+# ("<suite>'s generation cache key <digest>: computation 9f0d3452, ..."), which
+# benchmarks/carried_programs.py reads to say why a carried program did or did not load.
+KEY_LINE = "generation cache key"
 
 
 def _generate_demos(config, root: pathlib.Path, suites: tuple, image_size: int, backend: str) -> None:
@@ -427,12 +431,15 @@ def _generate_demos(config, root: pathlib.Path, suites: tuple, image_size: int, 
               f"once its own is compiled ...", flush=True)
         t0 = time.perf_counter()
         writes = CacheWrites()
-        compiling = generate.start_compiling_generation(suites, image_size)
+        keys = {}
+        compiling = generate.start_compiling_generation(suites, image_size, cache_keys=keys)
 
         def report_compiled(name):  # when each is ready, against its generation's start
             written = writes.claim()  # the file its compile wrote: what gpu_session.sh carries
             where = f"cache entry {' '.join(written)}" if written else "nothing new in the persistent cache"
             print(f"\n{name}'s generation rollout compiled at {time.perf_counter() - t0:.0f} s ({where})", flush=True)
+            for key in keys.get(name, []):  # what made it: set against another machine's (carried_programs.py)
+                print(f"{name}'s {KEY_LINE} {key.digest}: {key.describe()}", flush=True)
 
         for name, future in compiling.items():
             future.add_done_callback(lambda _, name=name: report_compiled(name))

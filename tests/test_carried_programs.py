@@ -124,8 +124,9 @@ def _card_slug() -> str:
 
 def test_a_watch_packs_the_generations_cache_entries_and_a_start_carries_them_in(tmp_path):
     """The watch packs the entries the data log names (and only those there), with its
-    manifest and the card's name; `gpu_session.sh carry-in` copies a card's carried programs
-    into the cache, keeping any entry already there."""
+    manifest, their keys and the card's name; `gpu_session.sh carry-in` copies a card's
+    carried programs into the cache, keeping any entry already there; a later watch says
+    whether they loaded."""
     logs, cache, out = tmp_path / "runs" / "logs", tmp_path / "cache", tmp_path / "out"
     for d in (logs, cache, out):
         d.mkdir(parents=True)
@@ -134,6 +135,7 @@ def test_a_watch_packs_the_generations_cache_entries_and_a_start_carries_them_in
         "\nobject's generation rollout compiled at 70 s (cache entry jit__lambda-b-cache jit_init-c-cache)\n"
         "spatial:  50%|#####     | 100/200 [00:10<00:10,  9.0it/s]\r"
         "\nspatial's generation rollout compiled at 80 s (cache entry jit__lambda-a-cache)\n"
+        + _key_line("spatial", "a") +
         "\ngoal's generation rollout compiled at 90 s (nothing new in the persistent cache)\n"
         "\nlong's generation rollout compiled at 95 s (cache entry jit__lambda-gone-cache)\n")
     for name in ("jit__lambda-a-cache", "jit__lambda-b-cache", "jit_init-c-cache", "jit_train-d-cache"):
@@ -144,8 +146,9 @@ def test_a_watch_packs_the_generations_cache_entries_and_a_start_carries_them_in
     script = str(ROOT / "benchmarks" / "gpu_session.sh")
     subprocess.run(["bash", script, "watch", "0"], capture_output=True, text=True, check=True, env=env)
     with tarfile.open(out / "generation_programs.tar") as tar:
-        assert sorted(tar.getnames()) == ["card_slug", "generation_programs.txt", "jit__lambda-a-cache",
-                                          "jit__lambda-b-cache", "jit_init-c-cache"]
+        assert sorted(tar.getnames()) == ["card_slug", "generation_keys.txt", "generation_programs.txt",
+                                          "jit__lambda-a-cache", "jit__lambda-b-cache", "jit_init-c-cache"]
+        assert tar.extractfile("generation_keys.txt").read().decode() == _key_line("spatial", "a")
         assert tar.extractfile("generation_programs.txt").read().decode() == (
             "object jit__lambda-b-cache jit_init-c-cache\nspatial jit__lambda-a-cache\nlong jit__lambda-gone-cache\n")
         assert tar.extractfile("card_slug").read().decode().strip() == _card_slug()
@@ -160,3 +163,53 @@ def test_a_watch_packs_the_generations_cache_entries_and_a_start_carries_them_in
     assert (cache / "jit__lambda-e-cache").read_bytes() == b"carried"
     assert (cache / "jit__lambda-a-cache").read_bytes() == b"jit__lambda-a-cache"  # not overwritten
     assert not (cache / "manifest.txt").exists()
+    (carried / "keys.txt").write_text(_key_line("spatial", "e", backend="44444444"))
+    watched = subprocess.run(["bash", script, "watch", "0"], capture_output=True, text=True, check=True, env=env)
+    assert ("== carried programs\nspatial: missed the carried program; the keys differ in backend version\n"
+            in watched.stdout), watched.stdout
+
+
+def _key_line(suite: str, digest: str, backend: str = "22222222") -> str:
+    return f"{suite}'s generation cache key {digest}: computation 11111111, backend version {backend}\n"
+
+
+def test_compare_says_which_carried_programs_loaded_and_what_differed_where_one_missed(tmp_path):
+    """A suite whose key is the carried program's loaded; one whose key differs names the
+    parts that differ (or, for programs kept before their parts were, only that it missed);
+    a suite with nothing carried says so, though an old key line of it remains."""
+    folder = tmp_path / CARD
+    folder.mkdir()
+    (folder / "manifest.txt").write_text("spatial jit__lambda-aa-cache\nobject jit__lambda-bb-cache\n"
+                                         "goal jit__lambda-cc-cache jit_init-dd-cache\n")
+    (folder / "keys.txt").write_text(_key_line("spatial", "aa") + _key_line("object", "bb") + _key_line("long", "ee"))
+    log = ("\nspatial's generation rollout compiled at 9 s (nothing new in the persistent cache)\n"
+           + _key_line("spatial", "aa") + _key_line("object", "b2", backend="33333333")
+           + _key_line("goal", "dd").replace("\n", "\r") + _key_line("long", "ee"))
+    assert carried_programs.compare(folder, log) == [
+        "spatial: same key as the carried program's: loaded from the cache",
+        "object: missed the carried program; the keys differ in backend version",
+        "goal: same key as the carried program's: loaded from the cache",  # its parts were not kept
+        "long: nothing carried"]
+    assert carried_programs.compare(folder, log.replace("dd: ", "d3: ")
+                                    )[2] == "goal: missed the carried program (its key's parts were not kept)"
+    assert carried_programs.compare(folder, "no keys here\n") == []
+
+
+def test_keep_keeps_each_programs_key_beside_it_and_fit_drops_it_with_the_program(tmp_path):
+    root = _repo(tmp_path)
+    card = {"card_slug": CARD.encode()}
+    carried_programs.keep(_tar(tmp_path / "a.tar", {
+        "generation_programs.txt": b"spatial e_spatial\nobject e_object\n", **card, "e_spatial": b"1", "e_object": b"2",
+        "generation_keys.txt": (_key_line("spatial", "a1") + "noise\n" + _key_line("object", "b1")).encode()}), root)
+    folder = root / ".jaxcache" / CARD
+    assert (folder / "keys.txt").read_text() == _key_line("spatial", "a1") + _key_line("object", "b1")
+    carried_programs.keep(_tar(tmp_path / "b.tar", {  # spatial loaded; object compiled anew, with another key
+        "generation_programs.txt": b"object e_object2\n", **card, "e_object2": b"3",
+        "generation_keys.txt": (_key_line("spatial", "a1") + _key_line("object", "b2")).encode()}), root)
+    assert (folder / "keys.txt").read_text() == _key_line("spatial", "a1") + _key_line("object", "b2")
+    limit = carried_programs.tree_bytes(root) + carried_programs.file_cost(2000) + 100 + 4 * 1024 - 1
+    # room for the manifest, the keys and spatial's program (1024 B each), not object's too
+    report = carried_programs.fit(root, limit=limit, margin=100)
+    assert report["cards"][CARD]["kept"] == ["spatial"]
+    assert (folder / "keys.txt").read_text() == _key_line("spatial", "a1")
+    assert sorted(p.name for p in folder.iterdir()) == ["e_spatial", "keys.txt", "manifest.txt"]

@@ -130,6 +130,67 @@ def test_a_program_key_changes_with_what_shapes_the_program():
     assert key != program_key(suite="spatial", chunk=32) and key != program_key(suite="goal", chunk=64)
 
 
+def test_start_compiles_hands_each_job_the_cache_keys_its_compile_computed(tmp_path):
+    """With ``cache_keys``, each side-by-side compile gets the keys it computed: the digest
+    that names the file it wrote, and the parts jax hashed into it (the computation differs
+    between programs, the machine's parts do not; the compile options may differ too); a hit computes the same key again. The
+    debug logger that carries them is quiet and put back afterwards. In a process of its own:
+    the cache's folder is fixed once a process uses it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = """
+import json, logging, jax, jax.numpy as jnp, numpy as np
+from driftjax import compile_cache
+compile_cache.enable_compilation_cache()
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+x = np.ones(7, np.float32)
+jobs = [(jax.jit(lambda v: jnp.cumsum(jnp.sin(v) * 3.0)), (x,)), (jax.jit(lambda v: jnp.cos(v) - 1.5), (x,))]
+keys = [[], []]
+for future in compile_cache.start_compiles(jobs, cache_keys=keys):
+    future.result()
+jax.clear_caches()
+again = [[]]
+compile_cache.start_compiles(jobs[:1], cache_keys=again)[0].result()
+logger = logging.getLogger("jax._src.cache_key")
+print(json.dumps({"keys": [[[k.digest, k.parts] for k in job] for job in keys],
+                  "again": [k.digest for k in again[0]], "entries": sorted(compile_cache.cache_entries()),
+                  "logger": [logger.level, logger.propagate, len(logger.handlers)]}))
+"""
+    env = {**os.environ, "DRIFTJAX_JAX_CACHE": str(tmp_path / "cache"), "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "get_cache_key" not in out.stderr  # the parts are captured, not printed
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    (first,), (second,) = report["keys"]
+    for digest, parts in (first, second):
+        assert any(entry.endswith(f"-{digest}-cache") for entry in report["entries"]), (digest, report["entries"])
+        assert list(parts)[0] == "computation" and "backend version" in parts and "compile_options" in parts
+        assert all(len(h) == 64 for h in parts.values())
+    assert first[0] != second[0] and first[1]["computation"] != second[1]["computation"]
+    machine = ("jax_lib version", "backend version", "XLA flags", "accelerator_config")
+    assert [first[1][part] for part in machine] == [second[1][part] for part in machine]
+    assert report["again"] == [first[0]]
+    assert report["logger"] == [0, True, 0]  # NOTSET, propagating, no handler: as before
+
+
+def test_start_compiles_wants_one_key_list_per_job():
+    from driftjax.compile_cache import start_compiles
+
+    with pytest.raises(ValueError, match="1 lists for 2 jobs"):
+        start_compiles([(None, ()), (None, ())], cache_keys=[[]])
+
+
+def test_a_key_is_described_part_by_part_in_jaxs_order():
+    from driftjax.compile_cache import CacheKey
+
+    key = CacheKey("ab" * 32, {"computation": "9f0d3452" + "0" * 56, "backend version": "3357b7ac" + "1" * 56})
+    assert key.describe() == "computation 9f0d3452, backend version 3357b7ac"
+    assert key.describe(4) == "computation 9f0d, backend version 3357"
+
+
 def test_cache_writes_names_the_file_each_compile_writes_and_nothing_for_a_hit(tmp_path):
     """`CacheWrites.claim` returns the persistent-cache entry a compile has just written
     (what gpu_session.sh packs for the next machine), and nothing when the cache answered the

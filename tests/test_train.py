@@ -195,8 +195,11 @@ def test_each_suites_demos_are_generated_once_its_own_rollout_is_compiled(tmp_pa
 
     in_cache = {"jit_older-cache"}  # there before the generation: nobody's
 
-    def start_compiling(names, image_size):
+    def start_compiling(names, image_size, cache_keys):
         in_cache.add("jit__lambda-spatial-cache")  # spatial's compile, already done
+        for name in names:  # each compile's key, as compile_cache.start_compiles hands it on
+            cache_keys[name] = [compile_cache.CacheKey(f"{name}-digest", {"computation": f"{name}c0ffee" * 8,
+                                                                            "backend version": "b" * 64})]
         return dict(compiles)
 
     monkeypatch.setattr(compile_cache, "cache_entries", lambda: frozenset(in_cache))
@@ -217,6 +220,9 @@ def test_each_suites_demos_are_generated_once_its_own_rollout_is_compiled(tmp_pa
         assert re.search(fr"{name}'s generation rollout compiled at \d+ s \(cache entry jit__lambda-{name}-cache\)",
                          out), out
     assert re.search(r"goal's generation rollout compiled at \d+ s \(nothing new in the persistent cache\)", out)
+    for name in suites:  # each key and its parts, for carried_programs.py to set against another machine's
+        computation = (f"{name}c0ffee" * 8)[:8]  # each part's first 8 hex digits
+        assert f"{name}'s {train.KEY_LINE} {name}-digest: computation {computation}, backend version bbbbbbbb\n" in out
 
 
 class _NullWriter:

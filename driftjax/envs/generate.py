@@ -60,15 +60,24 @@ def generation_jobs(suite_names, image_size: int, batch_size: int = 50) -> list:
   return jobs
 
 
-def start_compiling_generation(suite_names, image_size: int, batch_size: int = 50) -> dict:
+def start_compiling_generation(suite_names, image_size: int, batch_size: int = 50,
+                               cache_keys: dict | None = None) -> dict:
   """Starts compiling the generation rollouts of several suites side by side (lowered one
   after another in the given order, each compiled in a thread of its own) and returns at
   once: suite name -> future of the executable (``None`` where the compile failed) for
   ``generate_suite(..., compiled_rollout=...)``. A suite's generation can start on the
-  accelerator while the later ones still lower and compile on the host."""
+  accelerator while the later ones still lower and compile on the host.
+
+  ``cache_keys``: a dict that gets, per suite, the list of persistent-cache keys its
+  compile computed (``compile_cache.CacheKey``), filled before the suite's future is done.
+  """
   from driftjax.compile_cache import start_compiles
 
-  return dict(zip(suite_names, start_compiles(generation_jobs(suite_names, image_size, batch_size))))
+  keys = None
+  if cache_keys is not None:
+    keys = [cache_keys.setdefault(name, []) for name in suite_names]
+  jobs = generation_jobs(suite_names, image_size, batch_size)
+  return dict(zip(suite_names, start_compiles(jobs, cache_keys=keys)))
 
 
 def episodes_from_traj(traj: dict, max_len: int | None = None):
