@@ -3,14 +3,16 @@
 Compiling a scanned VLA or a vmapped MJX rollout takes tens of seconds; the cache makes the
 second run (a resume, an evaluation of the same shapes, the test suite) skip it. Programs
 compiled side by side in threads, and programs exported ahead (`jax.export`), which a later
-process loads without tracing their Python function again, are here too.
+process loads without tracing their Python function again, are here too, and so are the
+keys jax files programs under, part by part (`capture_cache_keys`): a program carried from
+another machine loads only where its key is the same.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
-import dataclasses
 import contextlib
+import dataclasses
 import functools
 import logging
 import os
