@@ -85,27 +85,35 @@ def read_manifest(folder: pathlib.Path) -> list[tuple[str, list[str]]]:
     return sorted(rows.items(), key=lambda row: rank.get(row[0], len(rank)))
 
 
+def _key_matches(text: str):
+    """The `KEY_LINE` matches of ``text``'s lines (a progress bar's carriage returns split lines too)."""
+    return (match for line in text.replace("\r", "\n").splitlines() if (match := KEY_LINE.match(line.strip())))
+
+
 def parse_keys(text: str) -> dict[str, tuple[str, dict[str, str]]]:
     """``{suite: (digest, {part: its first hex digits})}`` from the key lines of a data log
     or a ``keys.txt`` (a suite's last line wins; lines that are not key lines are skipped)."""
-    keys = {}
-    for line in text.replace("\r", "\n").splitlines():
-        if match := KEY_LINE.match(line.strip()):
-            suite, digest, parts = match.groups()
-            keys[suite] = (digest, dict(part.rsplit(" ", 1) for part in parts.split(", ") if " " in part))
-    return keys
+    return {suite: (digest, dict(part.rsplit(" ", 1) for part in parts.split(", ") if " " in part))
+            for suite, digest, parts in (match.groups() for match in _key_matches(text))}
 
 
 def key_lines(text: str, suites) -> list[str]:
     """The key lines of ``text`` (each ending in a newline) whose suite is in ``suites``."""
-    return [line.strip() + "\n" for line in text.replace("\r", "\n").splitlines()
-            if (match := KEY_LINE.match(line.strip())) and match.group(1) in suites]
+    return [match.group(0) + "\n" for match in _key_matches(text) if match.group(1) in suites]
+
+
+def write_keys(folder: pathlib.Path, lines: list[str]) -> None:
+    """``folder``'s ``keys.txt`` as ``lines``; none left: no file (it would only take room)."""
+    if lines:
+        (folder / KEYS).write_text("".join(lines))
+    elif (folder / KEYS).is_file():
+        (folder / KEYS).unlink()
 
 
 def prune_keys(folder: pathlib.Path, suites) -> None:
     """Keeps the key lines of ``suites`` only (those whose programs the folder still holds)."""
     if (folder / KEYS).is_file():
-        (folder / KEYS).write_text("".join(key_lines((folder / KEYS).read_text(), set(suites))))
+        write_keys(folder, key_lines((folder / KEYS).read_text(), set(suites)))
 
 
 def entry_digest(entry: str) -> str:
@@ -213,10 +221,7 @@ def keep(tar_path: pathlib.Path, root: pathlib.Path, limit: int = LIMIT_BYTES, m
         older = key_lines((folder / KEYS).read_text(), set(rows) - set(new)) if (folder / KEYS).is_file() else []
         fresh = key_lines(tar.extractfile("generation_keys.txt").read().decode(), set(new)) \
             if "generation_keys.txt" in names else []
-        if older or fresh:
-            (folder / KEYS).write_text("".join(older + fresh))
-        elif (folder / KEYS).is_file():
-            (folder / KEYS).unlink()
+        write_keys(folder, older + fresh)
     return fit(root, limit, margin)
 
 
