@@ -23,11 +23,14 @@ programs again when the tree has grown past the room; run it before a call.
 Each suite's key and the parts jax hashed into it (the computation, the backend's version,
 the accelerator's config, ...) come in the data log too and are kept beside the programs
 (``keys.txt``); ``compare`` sets a machine's against the carried ones, and `gpu_session.sh
-watch` prints it: which programs loaded, and for those that missed, what differed.
+watch` prints it: which programs loaded, and for those that missed, what differed. A
+watch packs no tar when every carried program loaded (nothing new was compiled); ``keys``
+then keeps the parts of those that loaded from the session's ``generation_keys.txt``.
 
 usage: python benchmarks/carried_programs.py keep runs/cpu43/N/generation_programs.tar
        python benchmarks/carried_programs.py fit
        python benchmarks/carried_programs.py compare .jaxcache/NVIDIA_H100_80GB_HBM3 runs/paper/logs/data-gpu-pilot.log
+       python benchmarks/carried_programs.py keys .jaxcache/NVIDIA_H100_80GB_HBM3 runs/session/generation_keys.txt
 """
 
 from __future__ import annotations
@@ -119,6 +122,31 @@ def prune_keys(folder: pathlib.Path, suites) -> None:
 def entry_digest(entry: str) -> str:
     """The key's digest in a cache entry's name (``jit__lambda-<digest>-cache``)."""
     return entry.removesuffix("-cache").rsplit("-", 1)[-1]
+
+
+def loaded_key_lines(rows, log_text: str) -> list[str]:
+    """The key lines of ``log_text`` whose suite's program loaded from the ``(suite, [entry,
+    ...])`` rows carried: the key's digest names one of that suite's entries."""
+    carried = {suite: {entry_digest(entry) for entry in entries} for suite, entries in rows}
+    return [match.group(0) + "\n" for match in _key_matches(log_text)
+            if match.group(2) in carried.get(match.group(1), ())]
+
+
+def _by_suite(lines: list[str]) -> dict[str, str]:
+    """``{suite: its key line}`` (a suite's last line wins)."""
+    return {KEY_LINE.match(line).group(1): line for line in lines}
+
+
+def keys(folder: pathlib.Path, log_text: str) -> list[str]:
+    """Keeps in ``folder``'s ``keys.txt`` the key line of each carried suite whose program
+    loaded on the machine that wrote ``log_text`` (its parts, unknown for programs kept
+    before session 50, are then that machine's); returns those suites, in the manifest's order."""
+    rows = read_manifest(folder)
+    old = (folder / KEYS).read_text() if (folder / KEYS).is_file() else ""
+    loaded = _by_suite(loaded_key_lines(rows, log_text))
+    lines = _by_suite(key_lines(old, {suite for suite, _ in rows})) | loaded
+    write_keys(folder, [lines[suite] for suite, _ in rows if suite in lines])
+    return [suite for suite, _ in rows if suite in loaded]
 
 
 def compare(carried: pathlib.Path, log_text: str) -> list[str]:
@@ -245,6 +273,9 @@ def main(argv=None) -> None:
     c = sub.add_parser("compare", help="whether a data log's generation keys are the carried programs'")
     c.add_argument("carried", type=pathlib.Path, help=".jaxcache/<card>: the carried programs' folder")
     c.add_argument("data_log", type=pathlib.Path)
+    y = sub.add_parser("keys", help="keep the key parts of the carried programs that loaded (no tar came back)")
+    y.add_argument("carried", type=pathlib.Path, help=".jaxcache/<card>: the carried programs' folder")
+    y.add_argument("data_log", type=pathlib.Path, help="a data log, or a watch's generation_keys.txt")
     for p in sub.choices.values():
         p.add_argument("--root", type=pathlib.Path, default=ROOT)
         p.add_argument("--limit-bytes", type=int, default=LIMIT_BYTES)
@@ -253,6 +284,13 @@ def main(argv=None) -> None:
     if args.command == "compare":
         lines = compare(args.carried, args.data_log.read_text(errors="replace"))
         print("\n".join(lines) if lines else f"{args.data_log}: no generation cache keys logged")
+        return
+    if args.command == "keys":
+        if not (args.carried / MANIFEST).is_file():
+            sys.exit(f"{args.carried}: no {MANIFEST}; is it a .jaxcache/<card> folder?")
+        suites = keys(args.carried, args.data_log.read_text(errors="replace"))
+        print(f"{args.carried / KEYS}: kept the key parts of {', '.join(suites) or 'none'}"
+              + ("" if suites else f" (no suite of {args.data_log} loaded a carried program)"))
         return
     if args.command == "keep":
         report = keep(args.tar, args.root, args.limit_bytes, args.margin_bytes)

@@ -213,3 +213,31 @@ def test_keep_keeps_each_programs_key_beside_it_and_fit_drops_it_with_the_progra
     assert report["cards"][CARD]["kept"] == ["spatial"]
     assert (folder / "keys.txt").read_text() == _key_line("spatial", "a1")
     assert sorted(p.name for p in folder.iterdir()) == ["e_spatial", "keys.txt", "manifest.txt"]
+
+
+def test_keys_keeps_the_parts_of_the_carried_programs_that_loaded(tmp_path, capsys):
+    """With no tar back (every carried program loaded), `keys` keeps the key lines of the
+    suites whose digest names a carried entry, beside the lines kept before, in the
+    manifest's order; a suite that missed or carried nothing adds no line. A later miss of
+    such a program then names the part that differs."""
+    folder = tmp_path / CARD
+    folder.mkdir()
+    (folder / "manifest.txt").write_text("spatial jit__lambda-aa-cache\nobject jit__lambda-bb-cache\n"
+                                         "goal jit__lambda-cc-cache jit_init-dd-cache\n")
+    (folder / "keys.txt").write_text(_key_line("object", "bb"))
+    log = (_key_line("goal", "c2") + _key_line("spatial", "aa").replace("\n", "\r")
+           + _key_line("long", "ee") + "spatial's generation rollout compiled at 9 s\n")
+    assert carried_programs.keys(folder, log) == ["spatial"]
+    assert (folder / "keys.txt").read_text() == _key_line("spatial", "aa") + _key_line("object", "bb")
+    assert carried_programs.keys(folder, _key_line("goal", "dd")) == ["goal"]  # goal's second entry
+    assert (folder / "keys.txt").read_text().splitlines()[-1] == _key_line("goal", "dd").strip()
+    later = _key_line("spatial", "a9", backend="44444444")
+    assert carried_programs.compare(folder, later) == [
+        "spatial: missed the carried program; the keys differ in backend version"]
+
+    log_path = tmp_path / "generation_keys.txt"
+    log_path.write_text(_key_line("long", "ee"))
+    carried_programs.main(["keys", str(folder), str(log_path)])
+    assert "kept the key parts of none (no suite of" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no manifest.txt"):
+        carried_programs.main(["keys", str(tmp_path), str(log_path)])
