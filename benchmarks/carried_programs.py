@@ -105,6 +105,11 @@ def key_lines(text: str, suites) -> list[str]:
     return [match.group(0) + "\n" for match in _key_matches(text) if match.group(1) in suites]
 
 
+def read_keys(folder: pathlib.Path) -> str:
+    """``folder``'s ``keys.txt`` ("" where none was kept)."""
+    return (folder / KEYS).read_text() if (folder / KEYS).is_file() else ""
+
+
 def write_keys(folder: pathlib.Path, lines: list[str]) -> None:
     """``folder``'s ``keys.txt`` as ``lines``; none left: no file (it would only take room)."""
     if lines:
@@ -115,8 +120,7 @@ def write_keys(folder: pathlib.Path, lines: list[str]) -> None:
 
 def prune_keys(folder: pathlib.Path, suites) -> None:
     """Keeps the key lines of ``suites`` only (those whose programs the folder still holds)."""
-    if (folder / KEYS).is_file():
-        write_keys(folder, key_lines((folder / KEYS).read_text(), set(suites)))
+    write_keys(folder, key_lines(read_keys(folder), set(suites)))
 
 
 def entry_digest(entry: str) -> str:
@@ -142,9 +146,8 @@ def keys(folder: pathlib.Path, log_text: str) -> list[str]:
     loaded on the machine that wrote ``log_text`` (its parts, unknown for programs kept
     before session 50, are then that machine's); returns those suites, in the manifest's order."""
     rows = read_manifest(folder)
-    old = (folder / KEYS).read_text() if (folder / KEYS).is_file() else ""
     loaded = _by_suite(loaded_key_lines(rows, log_text))
-    lines = _by_suite(key_lines(old, {suite for suite, _ in rows})) | loaded
+    lines = _by_suite(key_lines(read_keys(folder), {suite for suite, _ in rows})) | loaded
     write_keys(folder, [lines[suite] for suite, _ in rows if suite in lines])
     return [suite for suite, _ in rows if suite in loaded]
 
@@ -153,7 +156,7 @@ def compare(carried: pathlib.Path, log_text: str) -> list[str]:
     """One line per suite the data log keyed: whether this machine's key is the carried
     program's (it loaded), and if not, which parts of the key differ; where the carried
     programs' parts were not kept (before session 50), only that it missed."""
-    carried_keys = parse_keys((carried / KEYS).read_text()) if (carried / KEYS).is_file() else {}
+    carried_keys = parse_keys(read_keys(carried))
     manifest = parse_manifest((carried / MANIFEST).read_text()) if (carried / MANIFEST).is_file() else {}
     lines = []
     for suite, (digest, parts) in parse_keys(log_text).items():
@@ -227,7 +230,8 @@ def keep(tar_path: pathlib.Path, root: pathlib.Path, limit: int = LIMIT_BYTES, m
 
     A suite the tar names replaces that suite's earlier programs (compiled from older code,
     or the same). A suite it does not name keeps what was carried: its compile was answered
-    from the cache, so those programs still serve."""
+    from the cache, so those programs still serve; where one loaded, its key's line comes
+    from the tar as `keys` gives it (the parts of programs kept without them)."""
     with tarfile.open(tar_path) as tar:
         names = set(tar.getnames())
         for needed in ("generation_programs.txt", "card_slug"):
@@ -245,11 +249,11 @@ def keep(tar_path: pathlib.Path, root: pathlib.Path, limit: int = LIMIT_BYTES, m
             if member.name in entries and member.isfile():
                 (folder / member.name).write_bytes(tar.extractfile(member).read())
         write_manifest(folder, rows.items())
-        # Each program's key, part by part (since session 50): the new suites' replace theirs.
-        older = key_lines((folder / KEYS).read_text(), set(rows) - set(new)) if (folder / KEYS).is_file() else []
-        fresh = key_lines(tar.extractfile("generation_keys.txt").read().decode(), set(new)) \
-            if "generation_keys.txt" in names else []
-        write_keys(folder, older + fresh)
+        # Each program's key, part by part (since session 50): the new suites' replace theirs,
+        # and the carried suites that loaded get theirs from the tar as `keys` gives them.
+        tar_keys = tar.extractfile("generation_keys.txt").read().decode() if "generation_keys.txt" in names else ""
+        write_keys(folder, key_lines(read_keys(folder), set(rows) - set(new)) + key_lines(tar_keys, set(new)))
+        keys(folder, tar_keys)
     return fit(root, limit, margin)
 
 

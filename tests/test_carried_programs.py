@@ -215,6 +215,21 @@ def test_keep_keeps_each_programs_key_beside_it_and_fit_drops_it_with_the_progra
     assert sorted(p.name for p in folder.iterdir()) == ["e_spatial", "keys.txt", "manifest.txt"]
 
 
+def test_keep_also_keeps_the_parts_of_a_carried_program_that_loaded(tmp_path):
+    """A tar of the suites compiled anew also names the keys of the carried ones that
+    loaded: one whose parts were not kept gets them, as `keys` would give them."""
+    root = _repo(tmp_path)
+    folder = root / ".jaxcache" / CARD
+    folder.mkdir(parents=True)
+    (folder / "jit__lambda-aa-cache").write_bytes(b"1")
+    (folder / "manifest.txt").write_text("spatial jit__lambda-aa-cache\n")  # kept before the parts were
+    carried_programs.keep(_tar(tmp_path / "a.tar", {
+        "generation_programs.txt": b"object jit__lambda-bb-cache\n", "card_slug": CARD.encode(),
+        "jit__lambda-bb-cache": b"2",
+        "generation_keys.txt": (_key_line("object", "bb") + _key_line("spatial", "aa")).encode()}), root)
+    assert (folder / "keys.txt").read_text() == _key_line("spatial", "aa") + _key_line("object", "bb")
+
+
 def test_keys_keeps_the_parts_of_the_carried_programs_that_loaded(tmp_path, capsys):
     """With no tar back (every carried program loaded), `keys` keeps the key lines of the
     suites whose digest names a carried entry, beside the lines kept before, in the
