@@ -133,9 +133,10 @@ def test_a_program_key_changes_with_what_shapes_the_program():
 def test_start_compiles_hands_each_job_the_cache_keys_its_compile_computed(tmp_path):
     """With ``cache_keys``, each side-by-side compile gets the keys it computed: the digest
     that names the file it wrote, and the parts jax hashed into it (the computation differs
-    between programs, the machine's parts do not; the compile options may differ too); a hit computes the same key again. The
-    debug logger that carries them is quiet and put back afterwards. In a process of its own:
-    the cache's folder is fixed once a process uses it."""
+    between programs, the machine's parts do not; the compile options may differ too); a
+    hit computes the same key again. The debug logger that carries them is quiet and put
+    back afterwards. In a process of its own: the cache's folder is fixed once a process
+    uses it."""
     import json
     import os
     import subprocess
