@@ -141,13 +141,16 @@ def _by_suite(lines: list[str]) -> dict[str, str]:
     return {KEY_LINE.match(line).group(1): line for line in lines}
 
 
-def keys(folder: pathlib.Path, log_text: str) -> list[str]:
+def keys(folder: pathlib.Path, log_text: str, kept: list[str] | None = None) -> list[str]:
     """Keeps in ``folder``'s ``keys.txt`` the key line of each carried suite whose program
     loaded on the machine that wrote ``log_text`` (its parts, unknown for programs kept
-    before session 50, are then that machine's); returns those suites, in the manifest's order."""
+    before session 50, are then that machine's), beside the ``kept`` lines (default: the
+    file's own); returns those suites, in the manifest's order."""
     rows = read_manifest(folder)
+    if kept is None:
+        kept = key_lines(read_keys(folder), {suite for suite, _ in rows})
     loaded = _by_suite(loaded_key_lines(rows, log_text))
-    lines = _by_suite(key_lines(read_keys(folder), {suite for suite, _ in rows})) | loaded
+    lines = _by_suite(kept) | loaded
     write_keys(folder, [lines[suite] for suite, _ in rows if suite in lines])
     return [suite for suite, _ in rows if suite in loaded]
 
@@ -252,8 +255,8 @@ def keep(tar_path: pathlib.Path, root: pathlib.Path, limit: int = LIMIT_BYTES, m
         # Each program's key, part by part (since session 50): the new suites' replace theirs,
         # and the carried suites that loaded get theirs from the tar as `keys` gives them.
         tar_keys = tar.extractfile("generation_keys.txt").read().decode() if "generation_keys.txt" in names else ""
-        write_keys(folder, key_lines(read_keys(folder), set(rows) - set(new)) + key_lines(tar_keys, set(new)))
-        keys(folder, tar_keys)
+        kept = key_lines(read_keys(folder), set(rows) - set(new)) + key_lines(tar_keys, set(new))
+        keys(folder, tar_keys, kept)
     return fit(root, limit, margin)
 
 
